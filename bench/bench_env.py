@@ -1,0 +1,160 @@
+"""Env and rollout throughput, per scenario, measured in one run.
+
+    python bench/bench_env.py [--steps 300] [--states 8] [--horizon 10] [--scenarios highway merge ...]
+
+Columns:
+  gym steps/s      raw gymnasium env (same config), uniform random actions
+  torchrl steps/s  gapl.envs.make_env (GymWrapper + info reader), same actions; ratio = torchrl / gym
+  rollout 1w       o^SIM samples/s (one sample = one (state, action) effect vector), 1 process
+  bound            gym steps/s / (L * K): what a rollout would reach at the raw env's speed
+  1w/bound         goal >= 0.8
+  rollout 2w       samples/s with 2 processes in parallel (wall clock); 2w/1w goal >= 1.6
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import time
+import warnings
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+warnings.filterwarnings("ignore")
+
+
+def _actions(n, seed=0):
+    import numpy as np
+
+    return np.random.default_rng(seed).integers(5, size=n)
+
+
+def bench_gym(scenario, steps):
+    import gymnasium as gym
+
+    from gapl.envs import scenario_config
+
+    env_id, cfg = scenario_config(scenario)
+    env = gym.make(env_id, config=cfg)
+    env.reset(seed=0)
+    acts = _actions(steps)
+    t = time.perf_counter()
+    for a in acts:
+        _, _, term, trunc, _ = env.step(int(a))
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - t)
+
+
+def bench_torchrl(scenario, steps):
+    import torch
+
+    from gapl.envs import make_env
+
+    env = make_env(scenario, seed=0)
+    td = env.reset()
+    acts = _actions(steps)
+    t = time.perf_counter()
+    for a in acts:
+        td["action"] = torch.tensor(int(a))
+        td = env.step(td)
+        done = td["next", "done"].item()
+        td = env.step_mdp(td)
+        if done:
+            td = env.reset()
+    return steps / (time.perf_counter() - t)
+
+
+def _states(scenario, n, seed):
+    """Visit n non-terminal states with random actions; yield the gym env at each."""
+    from gapl.envs import make_gym_env
+
+    env = make_gym_env(scenario)
+    env.reset(seed=seed)
+    acts = iter(_actions(10 * n + 100, seed))
+    for _ in range(n):
+        yield env
+        _, _, term, trunc, _ = env.step(int(next(acts)))
+        if term or trunc:
+            env.reset()
+
+
+def bench_rollouts(scenario, n_states, horizon, seed=0, barrier=None):
+    from gapl.rollouts import RolloutConfig, simulate_effects
+
+    cfg = RolloutConfig(horizon=horizon)
+    states = _states(scenario, n_states, seed)
+    env = next(states)
+    if barrier is not None:
+        barrier.wait()
+    t = time.perf_counter()
+    samples, elapsed = 0, 0.0
+    while True:
+        t0 = time.perf_counter()
+        simulate_effects(env, None, cfg, seed=samples)
+        elapsed += time.perf_counter() - t0  # only rollout time, not the visiting steps
+        samples += 5
+        try:
+            env = next(states)
+        except StopIteration:
+            break
+    return samples, elapsed, t
+
+
+def _worker(args):
+    scenario, n_states, horizon, seed, barrier = args
+    return bench_rollouts(scenario, n_states, horizon, seed, barrier)
+
+
+_BARRIER = None
+
+
+def _init(b):
+    global _BARRIER
+    _BARRIER = b
+    warnings.filterwarnings("ignore")
+
+
+def _worker_b(args):
+    return bench_rollouts(*args, barrier=_BARRIER)
+
+
+def bench_rollouts_parallel(scenario, n_states, horizon, workers):
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(workers)
+    with ctx.Pool(workers, initializer=_init, initargs=(barrier,)) as pool:
+        res = pool.map(_worker_b, [(scenario, n_states, horizon, 1000 + w) for w in range(workers)])
+    samples = sum(r[0] for r in res)
+    # each worker's rollout-only time; the slowest bounds the wall clock of the parallel batch
+    return samples / max(r[1] for r in res)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenarios", nargs="+", default=["highway", "merge", "roundabout", "intersection"])
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--states", type=int, default=8)
+    p.add_argument("--horizon", type=int, default=10)
+    a = p.parse_args()
+    rows = []
+    for s in a.scenarios:
+        gym_sps = bench_gym(s, a.steps)
+        trl_sps = bench_torchrl(s, a.steps)
+        n1, t1, _ = bench_rollouts(s, a.states, a.horizon)
+        r1 = n1 / t1
+        r2 = bench_rollouts_parallel(s, a.states, a.horizon, 2)
+        bound = gym_sps / a.horizon
+        rows.append((s, gym_sps, trl_sps, trl_sps / gym_sps, r1, bound, r1 / bound, r2, r2 / r1))
+        print(f"done {s}", flush=True)
+    head = ("scenario", "gym steps/s", "torchrl steps/s", "ratio", "rollout 1w", "bound", "1w/bound",
+            "rollout 2w", "2w/1w")
+    print(f"\nL = {a.horizon}, K = 1, {a.steps} env steps, {a.states} states x 5 actions per worker\n")
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for r in rows:
+        print(f"| {r[0]} | {r[1]:.1f} | {r[2]:.1f} | {r[3]:.2f} | {r[4]:.2f} | {r[5]:.2f} | {r[6]:.2f} | "
+              f"{r[7]:.2f} | {r[8]:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

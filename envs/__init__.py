@@ -1,0 +1,25 @@
+"""GAPL scenarios as TorchRL envs (installed as ``gapl.envs``)."""
+
+from gapl.envs.scenarios import (
+    FEATURES,
+    INFO_KEYS,
+    REWARD_COMPONENTS,
+    SCENARIOS,
+    GAPLInfoWrapper,
+    highway_core,
+    make_env,
+    make_gym_env,
+    scenario_config,
+)
+
+__all__ = [
+    "FEATURES",
+    "INFO_KEYS",
+    "REWARD_COMPONENTS",
+    "SCENARIOS",
+    "GAPLInfoWrapper",
+    "highway_core",
+    "make_env",
+    "make_gym_env",
+    "scenario_config",
+]

@@ -1,0 +1,42 @@
+"""Generate the grounder's warm-up dataset: ``python recipes/warmup.py scenario=merge samples=2000``.
+
+A uniform random policy visits states; each state gets o^SIM for all 5 actions from stochastic
+simulator rollouts (see ``gapl/warmup.py``). Runs on ``workers`` processes, shows a tqdm bar with
+samples/s and ETA, checkpoints every finished episode, and resumes after a kill: rerun the same
+command.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+warnings.filterwarnings("ignore", category=DeprecationWarning)
+
+
+@hydra.main(version_base=None, config_path="config", config_name="warmup")
+def main(cfg: DictConfig) -> None:
+    from gapl.config import ConfigError
+    from gapl.warmup import WarmupConfig, generate_warmup, load_warmup
+
+    values = OmegaConf.to_container(cfg, resolve=True)
+    progress = values.pop("progress", True)
+    try:
+        wcfg = WarmupConfig(**values)
+    except (ConfigError, TypeError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    out = generate_warmup(wcfg, progress=bool(progress))
+    data, meta = load_warmup(out)
+    print(
+        f"warm-up {meta['config']['scenario']}: {meta['states']} states x 5 actions = {meta['samples']} samples, "
+        f"{meta['episodes']} episodes, {meta['seconds_this_run']} s this run -> {os.path.abspath(out)}"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,92 @@
+import functools
+
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from gapl.actions import ACTION_NAMES
+from gapl.config import ConfigError
+from gapl.envs import FEATURES, INFO_KEYS, REWARD_COMPONENTS, SCENARIOS, highway_core, make_env
+
+ALL = list(SCENARIOS)
+
+
+@pytest.mark.parametrize("scenario", ALL)
+def test_specs_actions_and_info(scenario):
+    env = make_env(scenario, seed=0, vehicles_count=6)
+    check_env_specs(env)
+    core = highway_core(env)
+    assert env.action_spec.n == 5
+    assert tuple(core.action_type.actions[i] for i in range(5)) == ACTION_NAMES
+    td = env.rollout(3, break_when_any_done=False)
+    assert td["observation"].shape == (3, 6, len(FEATURES))
+    assert td["observation"][:, 0, 0].eq(1).all()  # ego present, first row
+    for key in INFO_KEYS:
+        assert ("next", key) in td.keys(True)
+    assert td["next", "crashed"].dtype == torch.bool
+    assert td["next", "reward_components"].shape == (3, len(REWARD_COMPONENTS))
+    assert td["next", "speed"].abs().sum() > 0
+    env.close()
+
+
+def test_intersection_keeps_its_target_speeds_and_gets_five_actions():
+    core = highway_core(make_env("intersection", seed=0))
+    assert list(core.config["action"]["target_speeds"]) == [0, 4.5, 9]
+    assert core.config["action"]["lateral"] is True
+    assert core.action_space.n == 5
+
+
+def test_knobs_take_effect():
+    core = highway_core(make_env("highway", seed=0, lanes_count=2, vehicles_density=2.0, duration=7,
+                                 simulation_frequency=10))
+    assert len(core.road.network.graph["0"]["1"]) == 2
+    assert core.config["vehicles_density"] == 2.0
+    assert core.config["duration"] == 7 and core.config["simulation_frequency"] == 10
+    core4 = highway_core(make_env("highway", seed=0, lanes_count=4))
+    assert len(core4.road.network.graph["0"]["1"]) == 4
+    assert core.config["observation"]["features"] == list(FEATURES)
+
+
+def test_highway_uses_fast_base_by_default():
+    assert SCENARIOS["highway"] == "highway-fast-v0"
+    assert highway_core(make_env("highway")).config["simulation_frequency"] == 5
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(scenario="parking"), r"scenario='parking'.*allowed values: \['highway', 'merge', 'roundabout', 'intersection'\]"),
+        (dict(scenario="highway", lanes_count=7), r"lanes_count=7.*allowed values: \[2, 3, 4\]"),
+        (dict(scenario="roundabout", lanes_count=3), r"lanes_count applies to scenarios \['highway'\]"),
+        (dict(scenario="highway", vehicles_count=1), r"vehicles_count=1"),
+        (dict(scenario="highway", highway_base="highway-v9"), r"highway_base.*highway-fast-v0"),
+    ],
+)
+def test_bad_config(kwargs, match):
+    with pytest.raises((ConfigError, ValueError), match=match):
+        make_env(**kwargs)
+
+
+def test_parallel_env_and_multiprocess_collector():
+    from torchrl.collectors import Collector
+    from torchrl.envs import ParallelEnv
+
+    create = functools.partial(make_env, "merge", vehicles_count=5)
+    penv = ParallelEnv(2, create, use_buffers=False)
+    try:
+        td = penv.rollout(4, break_when_any_done=False)
+        assert td.batch_size == (2, 4)
+        assert td["next", "crashed"].shape == (2, 4)
+    finally:
+        penv.close()
+
+    collector = Collector(
+        [create, create], policy=None, backend="process", frames_per_batch=16, total_frames=32,
+        auto_register_policy_transforms=False,
+    )
+    try:
+        batches = [b for b in collector]
+    finally:
+        collector.shutdown()
+    assert sum(b.numel() for b in batches) == 32
+    assert ("next", "reward_components") in batches[0].keys(True)

@@ -1,0 +1,85 @@
+import copy
+
+import numpy as np
+import pytest
+
+from gapl.config import ConfigError
+from gapl.envs import highway_core, make_env
+from gapl.rollouts import RolloutConfig, simulate_effects
+
+
+def _snapshot(core):
+    vs = core.road.vehicles
+    return (
+        core.time, core.steps, len(vs),
+        np.array([v.position for v in vs]).copy(), np.array([v.speed for v in vs]).copy(),
+        [getattr(v, "target_speed", None) for v in vs], [getattr(v, "DELTA", None) for v in vs],
+        copy.deepcopy(core.np_random.bit_generator.state),
+    )
+
+
+@pytest.fixture(scope="module")
+def highway_env():
+    env = make_env("highway", seed=3, vehicles_count=6)
+    env.reset()
+    return env
+
+
+def test_source_env_untouched_and_shapes(highway_env):
+    core = highway_core(highway_env)
+    before = _snapshot(core)
+    mean, std = simulate_effects(highway_env, config=RolloutConfig(horizon=4, num_rollouts=2), seed=0)
+    after = _snapshot(core)
+    assert before[:3] == after[:3]
+    np.testing.assert_array_equal(before[3], after[3])
+    np.testing.assert_array_equal(before[4], after[4])
+    assert before[5] == after[5] and before[6] == after[6] and before[7] == after[7]
+    assert mean.shape == (5, 4) and std.shape == (5, 4)
+    assert np.isfinite(mean).all() and (std >= 0).all()
+    assert ((mean[:, 1] >= 0) & (mean[:, 1] <= 1)).all()
+    # the env still steps normally afterwards, from the same state
+    highway_env.rand_step()
+
+
+def test_same_seed_same_targets_other_seed_differs():
+    env = make_env("highway", seed=1, vehicles_count=6)
+    env.reset()
+    cfg = RolloutConfig(horizon=6, num_rollouts=1)
+    a = simulate_effects(env, config=cfg, seed=11)[0]
+    b = simulate_effects(env, config=cfg, seed=11)[0]
+    np.testing.assert_array_equal(a, b)
+    others = [simulate_effects(env, config=cfg, seed=s)[0] for s in range(12, 18)]
+    assert any(not np.allclose(a, o) for o in others), "perturbation never changed the outcome"
+
+
+def test_k_rollouts_spread_and_single_action():
+    env = make_env("highway", seed=1, vehicles_count=6)
+    env.reset()
+    mean, std = simulate_effects(env, actions=3, config=RolloutConfig(horizon=6, num_rollouts=6), seed=0)
+    assert mean.shape == (1, 4)
+    assert std.max() > 0  # 6 perturbed rollouts of FASTER on a busy highway do not all agree
+    _, std1 = simulate_effects(env, actions=[0, 1], config=RolloutConfig(horizon=3, num_rollouts=1), seed=0)
+    assert (std1 == 0).all()
+
+
+def test_no_perturbation_is_deterministic():
+    env = make_env("highway", seed=1, vehicles_count=6)
+    env.reset()
+    cfg = RolloutConfig(horizon=5, perturb=False)
+    a = simulate_effects(env, config=cfg, seed=1)[0]
+    b = simulate_effects(env, config=cfg, seed=2)[0]
+    np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("kwargs,field", [(dict(horizon=0), "horizon"), (dict(num_rollouts=0), "num_rollouts"),
+                                          (dict(gamma=0.0), "gamma"), (dict(speed_jitter=0.9), "speed_jitter")])
+def test_bad_rollout_config(kwargs, field):
+    with pytest.raises(ConfigError, match=field):
+        RolloutConfig(**kwargs)
+
+
+def test_bad_action():
+    env = make_env("merge", seed=0)
+    env.reset()
+    with pytest.raises(ConfigError, match=r"action=5.*allowed"):
+        simulate_effects(env, actions=5)
