@@ -4,11 +4,15 @@
 
 Columns:
   gym steps/s      raw gymnasium env (same config), uniform random actions
-  torchrl steps/s  gapl.envs.make_env (GymWrapper + info reader), same actions; ratio = torchrl / gym
+  torchrl steps/s  gapl.envs.make_env (GymWrapper + info reader), the same actions and reset seeds,
+                   so both step through identical episodes; ratio = torchrl / gym (goal >= 0.9).
+                   Best of --repeats alternating runs of each.
   rollout 1w       o^SIM samples/s (one sample = one (state, action) effect vector), 1 process
-  bound            gym steps/s / (L * K): what a rollout would reach at the raw env's speed
-  1w/bound         goal >= 0.8
-  rollout 2w       samples/s with 2 processes in parallel (wall clock); 2w/1w goal >= 1.6
+  bound            gym steps/s / (L * K): samples/s if every rollout ran L full steps at raw speed
+  1w/bound         goal >= 0.8. Rollouts stop at a crash, so they often run fewer than L steps:
+  sim steps/s      decision steps actually simulated per second inside rollouts (vs gym steps/s:
+                   the clones skip observations, so this can exceed the raw env)
+  rollout 2w       samples/s with 2 processes on the same states (wall clock); 2w/1w goal >= 1.6
 """
 
 from __future__ import annotations
@@ -36,13 +40,15 @@ def bench_gym(scenario, steps):
 
     env_id, cfg = scenario_config(scenario)
     env = gym.make(env_id, config=cfg)
-    env.reset(seed=0)
+    episode = 0
+    env.reset(seed=episode)
     acts = _actions(steps)
     t = time.perf_counter()
     for a in acts:
         _, _, term, trunc, _ = env.step(int(a))
         if term or trunc:
-            env.reset()
+            episode += 1
+            env.reset(seed=episode)
     return steps / (time.perf_counter() - t)
 
 
@@ -51,8 +57,9 @@ def bench_torchrl(scenario, steps):
 
     from gapl.envs import make_env
 
-    env = make_env(scenario, seed=0)
-    td = env.reset()
+    env = make_env(scenario)
+    episode = 0
+    td = env.reset(seed=episode)
     acts = _actions(steps)
     t = time.perf_counter()
     for a in acts:
@@ -61,7 +68,8 @@ def bench_torchrl(scenario, steps):
         done = td["next", "done"].item()
         td = env.step_mdp(td)
         if done:
-            td = env.reset()
+            episode += 1
+            td = env.reset(seed=episode)
     return steps / (time.perf_counter() - t)
 
 
@@ -88,22 +96,17 @@ def bench_rollouts(scenario, n_states, horizon, seed=0, barrier=None):
     if barrier is not None:
         barrier.wait()
     t = time.perf_counter()
-    samples, elapsed = 0, 0.0
+    samples, elapsed, stats = 0, 0.0, {"steps": 0}
     while True:
         t0 = time.perf_counter()
-        simulate_effects(env, None, cfg, seed=samples)
+        simulate_effects(env, None, cfg, seed=samples, stats=stats)
         elapsed += time.perf_counter() - t0  # only rollout time, not the visiting steps
         samples += 5
         try:
             env = next(states)
         except StopIteration:
             break
-    return samples, elapsed, t
-
-
-def _worker(args):
-    scenario, n_states, horizon, seed, barrier = args
-    return bench_rollouts(scenario, n_states, horizon, seed, barrier)
+    return samples, elapsed, stats["steps"]
 
 
 _BARRIER = None
@@ -123,7 +126,7 @@ def bench_rollouts_parallel(scenario, n_states, horizon, workers):
     ctx = mp.get_context("spawn")
     barrier = ctx.Barrier(workers)
     with ctx.Pool(workers, initializer=_init, initargs=(barrier,)) as pool:
-        res = pool.map(_worker_b, [(scenario, n_states, horizon, 1000 + w) for w in range(workers)])
+        res = pool.map(_worker_b, [(scenario, n_states, horizon, 0) for _ in range(workers)])
     samples = sum(r[0] for r in res)
     # each worker's rollout-only time; the slowest bounds the wall clock of the parallel batch
     return samples / max(r[1] for r in res)
@@ -132,28 +135,31 @@ def bench_rollouts_parallel(scenario, n_states, horizon, workers):
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenarios", nargs="+", default=["highway", "merge", "roundabout", "intersection"])
-    p.add_argument("--steps", type=int, default=300)
-    p.add_argument("--states", type=int, default=8)
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--states", type=int, default=12)
     p.add_argument("--horizon", type=int, default=10)
+    p.add_argument("--repeats", type=int, default=2)
     a = p.parse_args()
     rows = []
     for s in a.scenarios:
-        gym_sps = bench_gym(s, a.steps)
-        trl_sps = bench_torchrl(s, a.steps)
-        n1, t1, _ = bench_rollouts(s, a.states, a.horizon)
+        gym_sps = trl_sps = 0.0
+        for _ in range(a.repeats):  # alternate, keep the best of each: the machine is noisy
+            gym_sps = max(gym_sps, bench_gym(s, a.steps))
+            trl_sps = max(trl_sps, bench_torchrl(s, a.steps))
+        n1, t1, steps1 = bench_rollouts(s, a.states, a.horizon)
         r1 = n1 / t1
         r2 = bench_rollouts_parallel(s, a.states, a.horizon, 2)
         bound = gym_sps / a.horizon
-        rows.append((s, gym_sps, trl_sps, trl_sps / gym_sps, r1, bound, r1 / bound, r2, r2 / r1))
+        rows.append((s, gym_sps, trl_sps, trl_sps / gym_sps, r1, bound, r1 / bound, steps1 / t1, r2, r2 / r1))
         print(f"done {s}", flush=True)
     head = ("scenario", "gym steps/s", "torchrl steps/s", "ratio", "rollout 1w", "bound", "1w/bound",
-            "rollout 2w", "2w/1w")
+            "sim steps/s", "rollout 2w", "2w/1w")
     print(f"\nL = {a.horizon}, K = 1, {a.steps} env steps, {a.states} states x 5 actions per worker\n")
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for r in rows:
         print(f"| {r[0]} | {r[1]:.1f} | {r[2]:.1f} | {r[3]:.2f} | {r[4]:.2f} | {r[5]:.2f} | {r[6]:.2f} | "
-              f"{r[7]:.2f} | {r[8]:.2f} |")
+              f"{r[7]:.1f} | {r[8]:.2f} | {r[9]:.2f} |")
 
 
 if __name__ == "__main__":

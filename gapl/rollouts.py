@@ -90,8 +90,12 @@ def clone_env(core: Any, seed: int | None, perturb: bool = True, speed_jitter: f
     return clone
 
 
-def rollout_once(core: Any, action: int, config: RolloutConfig, seed: int | None) -> np.ndarray:
-    """One stochastic rollout of ``action`` repeated ``config.horizon`` times: a 4-vector."""
+def rollout_once(core: Any, action: int, config: RolloutConfig, seed: int | None,
+                 stats: dict[str, int] | None = None) -> np.ndarray:
+    """One stochastic rollout of ``action`` repeated ``config.horizon`` times: a 4-vector.
+
+    ``stats["steps"]``, if given, is increased by the number of decision steps executed.
+    """
     clone = clone_env(core, seed, config.perturb, config.speed_jitter)
     prev_acc, prev_steer = ego_control(clone.vehicle)
     steps = []
@@ -102,6 +106,8 @@ def rollout_once(core: Any, action: int, config: RolloutConfig, seed: int | None
         prev_acc, prev_steer = acc, steer
         if terminated:
             break
+    if stats is not None:
+        stats["steps"] = stats.get("steps", 0) + len(steps)
     return aggregate_effects(np.stack(steps), config.gamma)
 
 
@@ -110,6 +116,7 @@ def simulate_effects(
     actions: int | list[int] | None = None,
     config: RolloutConfig = RolloutConfig(),
     seed: int | np.random.SeedSequence | None = None,
+    stats: dict[str, int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """o^SIM of each action from the env's current state.
 
@@ -118,6 +125,7 @@ def simulate_effects(
         actions: one action index, a list, or ``None`` for all 5.
         config: horizon ``L``, ``K`` rollouts, gamma, perturbation.
         seed: seeds the clones' RNGs (reproducible targets for a given seed).
+        stats: optional counters; ``stats["steps"]`` accumulates the simulated decision steps.
 
     Returns:
         ``(mean, std)``, each ``[len(actions), 4]`` (``[5, 4]`` by default) in
@@ -138,5 +146,5 @@ def simulate_effects(
     out = np.zeros((len(actions), config.num_rollouts, N_EFFECTS))
     for i, a in enumerate(actions):
         for k in range(config.num_rollouts):
-            out[i, k] = rollout_once(core, int(a), config, int(seeds[i, k]))
+            out[i, k] = rollout_once(core, int(a), config, int(seeds[i, k]), stats)
     return out.mean(axis=1), out.std(axis=1)

@@ -1,7 +1,12 @@
 """GAPL stages as TorchRL transforms (installed as ``gapl.transforms``).
 
-Each paper component is one transform: ``LLMEffectTransform``, ``GrounderTransform``,
-``DistillerTransform``, ``ShapedRewardTransform``. They land with their issues.
+Each paper component is one transform; the keys they write are documented constants:
+
+* :class:`GrounderTransform` -> ``GRO_EFFECTS_KEY = ("gapl", "gro_effects")``, ``[..., 5, 4]``
+
+``LLMEffectTransform``, ``DistillerTransform`` and ``ShapedRewardTransform`` land with their issues.
 """
 
-__all__: list[str] = []
+from gapl.transforms.grounder import GRO_EFFECTS_KEY, GrounderTransform
+
+__all__ = ["GRO_EFFECTS_KEY", "GrounderTransform"]

@@ -1,0 +1,176 @@
+"""Simulation-based Effect Grounder GRO_phi(s, a) (paper: "Effect Grounder Model", Appendix A).
+
+A multi-head Transformer: the ``N`` vehicle rows of the Kinematics observation become tokens
+(``(x, y, vx, vy)`` -> ``d_model``, plus a learned ego/other type embedding), the 5 actions become
+5 learned query tokens, and one Transformer encoder runs over ``[5 action tokens, N vehicle
+tokens]`` with padding vehicles (``presence == 0``) masked out. Each action token's output feeds
+four heads, so **one forward pass predicts all 5 actions** for a batch of states:
+
+* reward head   -> ``o_R``  (linear, de-normalised with the stored mean / std)
+* crash head    -> ``o_P``  in ``[0, 1]`` (a logit through a sigmoid; trained with BCE, see below)
+* energy head   -> ``o_E``  (linear, de-normalised)
+* comfort head  -> ``o_C``  (linear, de-normalised; positive = discomfort, see gapl.effects)
+
+Training targets: reward, energy and comfort are standardised per dimension with the training
+split's mean and std (stored in the model's buffers, so a checkpoint carries its normalisation);
+their loss is MSE on the standardised values. The crash target is a probability (the fraction
+of crashing rollouts, 0/1 when K = 1), so its head is trained with binary cross-entropy on the
+logit, which keeps the output in [0, 1] and does not saturate on the many exact zeros.
+
+``GrounderMLP`` is the baseline of the same interface (flattened observation -> 5 x 4), used to
+check that the Transformer earns its keep.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from gapl.actions import N_ACTIONS
+from gapl.config import check_choice, check_int
+from gapl.effects import N_EFFECTS
+
+CRASH = 1
+REGRESSED = (0, 2, 3)  # reward, energy, comfort: standardised + MSE
+
+
+@dataclass(frozen=True)
+class GrounderConfig:
+    arch: str = "transformer"  # transformer | mlp
+    n_vehicles: int = 10  # N, rows of the observation
+    n_features: int = 5  # presence + (x, y, vx, vy)
+    d_model: int = 64
+    n_heads: int = 4
+    n_layers: int = 2
+    dropout: float = 0.0
+
+    def __post_init__(self):
+        check_choice("arch", self.arch, ("transformer", "mlp"))
+        check_int("n_vehicles", self.n_vehicles, min_value=1)
+        check_int("n_features", self.n_features, min_value=2)
+        check_int("d_model", self.d_model, min_value=4)
+        check_int("n_heads", self.n_heads, min_value=1)
+        check_int("n_layers", self.n_layers, min_value=1)
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model={self.d_model} must be divisible by n_heads={self.n_heads}")
+
+
+class _Base(nn.Module):
+    """Normalisation buffers and the output transform shared by both architectures."""
+
+    def __init__(self, cfg: GrounderConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.register_buffer("target_mean", torch.zeros(N_EFFECTS))
+        self.register_buffer("target_std", torch.ones(N_EFFECTS))
+
+    def set_normalization(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        mean = torch.as_tensor(mean, dtype=torch.float32).clone()
+        std = torch.as_tensor(std, dtype=torch.float32).clone().clamp_min(1e-6)
+        mean[CRASH], std[CRASH] = 0.0, 1.0  # the crash head is a logit, not standardised
+        self.target_mean.copy_(mean)
+        self.target_std.copy_(std)
+
+    def normalize_targets(self, effects: torch.Tensor) -> torch.Tensor:
+        return (effects - self.target_mean) / self.target_std
+
+    def raw(self, observation: torch.Tensor) -> torch.Tensor:
+        """Head outputs before de-normalisation: ``[..., 5, 4]``; index 1 is the crash logit."""
+        raise NotImplementedError
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        """``observation [..., N, F]`` -> effects ``[..., 5, 4]`` in simulator units."""
+        z = self.raw(observation)
+        out = z * self.target_std + self.target_mean
+        return torch.cat([out[..., :CRASH], torch.sigmoid(z[..., CRASH : CRASH + 1]), out[..., CRASH + 1 :]], -1)
+
+    def _check_obs(self, observation: torch.Tensor) -> None:
+        if observation.shape[-2:] != (self.cfg.n_vehicles, self.cfg.n_features):
+            raise ValueError(
+                f"grounder expects observations [..., {self.cfg.n_vehicles}, {self.cfg.n_features}] "
+                f"(N vehicles x features), got {list(observation.shape)}"
+            )
+
+
+class _Heads(nn.Module):
+    """Four separate heads, one per effect dimension."""
+
+    def __init__(self, d: int):
+        super().__init__()
+        self.heads = nn.ModuleList(nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 1)) for _ in range(N_EFFECTS))
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return torch.cat([head(h) for head in self.heads], dim=-1)
+
+
+class GrounderTransformer(_Base):
+    def __init__(self, cfg: GrounderConfig):
+        super().__init__(cfg)
+        d = cfg.d_model
+        self.vehicle_in = nn.Linear(cfg.n_features - 1, d)
+        self.vehicle_type = nn.Embedding(2, d)  # 0 = ego, 1 = other
+        self.action_tokens = nn.Embedding(N_ACTIONS, d)
+        layer = nn.TransformerEncoderLayer(d, cfg.n_heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
+        self.encoder = nn.TransformerEncoder(layer, cfg.n_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d)
+        self.heads = _Heads(d)
+        types = torch.ones(cfg.n_vehicles, dtype=torch.long)
+        types[0] = 0
+        self.register_buffer("types", types, persistent=False)
+
+    def raw(self, observation: torch.Tensor) -> torch.Tensor:
+        self._check_obs(observation)
+        batch = observation.shape[:-2]
+        obs = observation.reshape(-1, *observation.shape[-2:])
+        present = obs[..., 0] > 0.5
+        present[:, 0] = True  # the ego is always there
+        tokens = self.vehicle_in(obs[..., 1:]) + self.vehicle_type(self.types)
+        actions = self.action_tokens.weight.expand(obs.shape[0], -1, -1)
+        x = torch.cat([actions, tokens], dim=1)
+        pad = torch.cat([torch.zeros(obs.shape[0], N_ACTIONS, dtype=torch.bool, device=obs.device), ~present], 1)
+        h = self.norm(self.encoder(x, src_key_padding_mask=pad)[:, :N_ACTIONS])
+        return self.heads(h).reshape(*batch, N_ACTIONS, N_EFFECTS)
+
+
+class GrounderMLP(_Base):
+    """Baseline: flattened (presence-masked) observation -> shared trunk -> 4 heads per action."""
+
+    def __init__(self, cfg: GrounderConfig):
+        super().__init__(cfg)
+        d = cfg.d_model
+        hidden = 4 * d
+        self.trunk = nn.Sequential(
+            nn.Linear(cfg.n_vehicles * cfg.n_features, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
+            nn.Linear(hidden, N_ACTIONS * d), nn.GELU(),
+        )
+        self.heads = _Heads(d)
+
+    def raw(self, observation: torch.Tensor) -> torch.Tensor:
+        self._check_obs(observation)
+        batch = observation.shape[:-2]
+        obs = observation.reshape(-1, self.cfg.n_vehicles * self.cfg.n_features)
+        h = self.trunk(obs).reshape(-1, N_ACTIONS, self.cfg.d_model)
+        return self.heads(h).reshape(*batch, N_ACTIONS, N_EFFECTS)
+
+
+def build_grounder(cfg: GrounderConfig) -> _Base:
+    return GrounderTransformer(cfg) if cfg.arch == "transformer" else GrounderMLP(cfg)
+
+
+def grounder_loss(model: _Base, observation: torch.Tensor, effects: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Multi-task loss: MSE on standardised reward/energy/comfort + BCE on the crash logit.
+
+    Returns ``(total, per_dimension [4])``.
+    """
+    z = model.raw(observation)
+    target = model.normalize_targets(effects)
+    mse = ((z[..., REGRESSED] - target[..., REGRESSED]) ** 2).flatten(0, -2).mean(0)
+    bce = nn.functional.binary_cross_entropy_with_logits(z[..., CRASH], effects[..., CRASH].clamp(0, 1))
+    per_dim = torch.stack([mse[0], bce, mse[1], mse[2]])
+    return per_dim.sum(), per_dim
+
+
+def config_dict(cfg: GrounderConfig) -> dict:
+    return asdict(cfg)

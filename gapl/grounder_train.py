@@ -1,0 +1,237 @@
+"""Warm-up training and evaluation of the grounder (paper: "Warm-up Pre-training", Table 3).
+
+* :func:`split_by_episode`: held-out episodes, never states of one episode on both sides.
+* :func:`train_grounder`: Adam (lr 1e-4, Appendix A), minibatches, early stopping on the
+  validation loss, tqdm, an optional TorchRL logger; returns the best model and its history.
+* :func:`effect_metrics`: per head MAE and R^2, plus AUROC and Brier score for the crash head.
+* :func:`save_grounder` / :func:`load_grounder`: a checkpoint carries the model config, its
+  normalisation (buffers), the scenario, the observation features and data provenance, and a
+  load that does not match what the caller expects fails with a clear error.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import math
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from gapl.config import ConfigError, check_float, check_int
+from gapl.effects import EFFECT_NAMES
+from gapl.grounder import GrounderConfig, build_grounder, grounder_loss
+from gapl.io import atomic_write_bytes, package_versions
+
+CHECKPOINT_FORMAT = "gapl-grounder-v1"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    lr: float = 1e-4  # Adam learning rate (paper, Appendix A)
+    batch_size: int = 128  # states per minibatch (x 5 actions)
+    max_epochs: int = 300
+    patience: int = 20  # epochs without validation improvement before stopping
+    val_fraction: float = 0.2  # fraction of *episodes* held out
+    seed: int = 0
+
+    def __post_init__(self):
+        check_float("lr", self.lr, min_value=0.0, max_value=1.0, min_inclusive=False)
+        check_int("batch_size", self.batch_size, min_value=1)
+        check_int("max_epochs", self.max_epochs, min_value=1)
+        check_int("patience", self.patience, min_value=1)
+        check_float("val_fraction", self.val_fraction, min_value=0.0, max_value=0.9, min_inclusive=False)
+        check_int("seed", self.seed, min_value=0)
+
+
+def split_by_episode(episode: torch.Tensor, val_fraction: float, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices ``(train, val)``: whole episodes go to one side (a seeded random choice)."""
+    episodes = torch.unique(episode)
+    if len(episodes) < 2:
+        raise ValueError("need at least 2 episodes to split train/validation by episode")
+    g = torch.Generator().manual_seed(seed)
+    perm = episodes[torch.randperm(len(episodes), generator=g)]
+    n_val = min(max(1, round(val_fraction * len(episodes))), len(episodes) - 1)
+    val_eps = perm[:n_val]
+    is_val = torch.isin(episode, val_eps)
+    return torch.nonzero(~is_val).squeeze(-1), torch.nonzero(is_val).squeeze(-1)
+
+
+def _batches(n: int, size: int, g: torch.Generator | None):
+    idx = torch.randperm(n, generator=g) if g is not None else torch.arange(n)
+    for i in range(0, n, size):
+        yield idx[i : i + size]
+
+
+@torch.no_grad()
+def evaluate_loss(model, obs, effects, batch_size=1024) -> tuple[float, np.ndarray]:
+    model.eval()
+    tot, per, n = 0.0, np.zeros(4), 0
+    for b in _batches(obs.shape[0], batch_size, None):
+        loss, per_dim = grounder_loss(model, obs[b], effects[b])
+        tot += float(loss) * len(b)
+        per += per_dim.numpy() * len(b)
+        n += len(b)
+    return tot / n, per / n
+
+
+def train_grounder(
+    obs_train: torch.Tensor,
+    eff_train: torch.Tensor,
+    obs_val: torch.Tensor,
+    eff_val: torch.Tensor,
+    model_cfg: GrounderConfig,
+    cfg: TrainConfig = TrainConfig(),
+    logger: Any = None,
+    progress: bool = True,
+    desc: str = "grounder",
+):
+    """Train on ``(obs_train, eff_train)``; early-stop on ``(obs_val, eff_val)``.
+
+    Returns ``(best model, history)``; history has per-epoch train/val loss per effect dimension.
+    """
+    from tqdm.auto import tqdm
+
+    torch.manual_seed(cfg.seed)
+    model = build_grounder(model_cfg)
+    flat = eff_train.reshape(-1, eff_train.shape[-1])
+    model.set_normalization(flat.mean(0), flat.std(0))
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    g = torch.Generator().manual_seed(cfg.seed)
+    history: dict[str, list] = {"epoch": [], "train": [], "val": [], "train_dims": [], "val_dims": []}
+    best, best_state, since = math.inf, copy.deepcopy(model.state_dict()), 0
+    bar = tqdm(range(cfg.max_epochs), desc=desc, disable=not progress, dynamic_ncols=True)
+    for epoch in bar:
+        model.train()
+        tot, per, n = 0.0, np.zeros(4), 0
+        for b in _batches(obs_train.shape[0], cfg.batch_size, g):
+            loss, per_dim = grounder_loss(model, obs_train[b], eff_train[b])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            tot += float(loss.detach()) * len(b)
+            per += per_dim.detach().numpy() * len(b)
+            n += len(b)
+        val, val_dims = evaluate_loss(model, obs_val, eff_val)
+        history["epoch"].append(epoch)
+        history["train"].append(tot / n)
+        history["val"].append(val)
+        history["train_dims"].append((per / n).tolist())
+        history["val_dims"].append(val_dims.tolist())
+        if logger is not None:
+            logger.log_scalar("train_loss", tot / n, step=epoch)
+            logger.log_scalar("val_loss", val, step=epoch)
+            for name, v in zip(EFFECT_NAMES, val_dims):
+                logger.log_scalar(f"val_loss_{name}", float(v), step=epoch)
+        if val < best - 1e-5:
+            best, best_state, since = val, copy.deepcopy(model.state_dict()), 0
+        else:
+            since += 1
+        bar.set_postfix(train=f"{tot / n:.3f}", val=f"{val:.3f}", best=f"{best:.3f}")
+        if since >= cfg.patience:
+            break
+    bar.close()
+    model.load_state_dict(best_state)
+    model.eval()
+    history["best_val"] = best
+    history["epochs_run"] = len(history["epoch"])
+    return model, history
+
+
+# ------------------------------------------------------------------ metrics
+def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve (Mann-Whitney U with tie-averaged ranks); nan if one class only."""
+    scores, labels = np.asarray(scores, float), np.asarray(labels, bool)
+    n_pos, n_neg = labels.sum(), (~labels).sum()
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    order = np.argsort(scores, kind="mergesort")
+    ranks = np.empty(len(scores))
+    sorted_scores = scores[order]
+    i = 0
+    while i < len(scores):  # average ranks over ties
+        j = i
+        while j + 1 < len(scores) and sorted_scores[j + 1] == sorted_scores[i]:
+            j += 1
+        ranks[order[i : j + 1]] = (i + j) / 2 + 1
+        i = j + 1
+    return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def effect_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per effect dimension: MAE and R^2 over all (state, action) pairs; crash adds AUROC, Brier."""
+    pred = np.asarray(pred, float).reshape(-1, 4)
+    target = np.asarray(target, float).reshape(-1, 4)
+    out = {}
+    for i, name in enumerate(EFFECT_NAMES):
+        err = pred[:, i] - target[:, i]
+        ss_tot = float(((target[:, i] - target[:, i].mean()) ** 2).sum())
+        m = {"mae": float(np.abs(err).mean()), "r2": float(1 - (err**2).sum() / ss_tot) if ss_tot > 0 else float("nan")}
+        if name == "crash":
+            m["auroc"] = auroc(pred[:, i], target[:, i] > 0.5)
+            m["brier"] = float(((pred[:, i] - (target[:, i] > 0.5)) ** 2).mean())
+        out[name] = m
+    return out
+
+
+@torch.no_grad()
+def predict(model, obs: torch.Tensor, batch_size: int = 2048) -> torch.Tensor:
+    model.eval()
+    return torch.cat([model(obs[b]) for b in _batches(obs.shape[0], batch_size, None)])
+
+
+# ------------------------------------------------------------------ checkpoints
+def save_grounder(path: str | os.PathLike, model, meta: dict[str, Any]) -> None:
+    """Atomically save a grounder checkpoint with its config, normalisation and provenance."""
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "model_config": asdict(model.cfg),
+        "state_dict": model.state_dict(),
+        "meta": meta,
+        "versions": package_versions(),
+    }
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_grounder(
+    path: str | os.PathLike,
+    *,
+    scenario: str | None = None,
+    n_vehicles: int | None = None,
+    features: list[str] | tuple[str, ...] | None = None,
+):
+    """Load a checkpoint; returns ``(model in eval mode, meta)``.
+
+    Raises ``FileNotFoundError`` for a missing file and ``ConfigError`` when the checkpoint was
+    trained for another scenario, another number of vehicles ``N`` or another feature set.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"grounder checkpoint {str(path)!r} does not exist (train one with recipes/train_grounder.py)")
+    payload = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ConfigError(f"{str(path)!r} is not a gapl grounder checkpoint (format {CHECKPOINT_FORMAT!r} expected)")
+    cfg = GrounderConfig(**payload["model_config"])
+    meta = payload["meta"]
+    if scenario is not None and meta.get("scenario") != scenario:
+        raise ConfigError(
+            f"grounder {str(path)!r} was trained for scenario={meta.get('scenario')!r}, not {scenario!r}"
+        )
+    if n_vehicles is not None and cfg.n_vehicles != n_vehicles:
+        raise ConfigError(
+            f"grounder {str(path)!r} was trained for vehicles_count N={cfg.n_vehicles}, not {n_vehicles}"
+        )
+    if features is not None and list(meta.get("features", [])) != list(features):
+        raise ConfigError(
+            f"grounder {str(path)!r} was trained on features {meta.get('features')}, not {list(features)}"
+        )
+    model = build_grounder(cfg)
+    model.load_state_dict(payload["state_dict"])
+    model.eval()
+    return model, meta

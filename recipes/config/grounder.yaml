@@ -1,0 +1,28 @@
+# Train the Simulation-based Effect Grounder on a warm-up dataset (recipes/warmup.py makes one).
+# python recipes/train_grounder.py data=artifacts/warmup/intersection
+data: artifacts/warmup/${scenario}   # warm-up dataset folder (meta.json + data/)
+scenario: highway                    # must match the dataset's scenario
+out: artifacts/grounder/${scenario}  # checkpoint grounder.pt, curves.png, metrics.json, CSV logs
+limit_samples: null                  # train on the first M (state, action) samples of the training split
+model:
+  arch: transformer                  # transformer | mlp (the baseline)
+  d_model: 64
+  n_heads: 4
+  n_layers: 2
+  dropout: 0.0
+train:
+  lr: 1.0e-4                         # Adam (paper, Appendix A)
+  batch_size: 128                    # states per minibatch (x 5 actions)
+  max_epochs: 300
+  patience: 20                       # early stopping on the validation loss [epochs]
+  val_fraction: 0.2                  # held-out fraction of episodes
+  seed: 0
+progress: true
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job_logging:
+    root:
+      level: WARNING
