@@ -142,6 +142,30 @@ def train_grounder(
     return model, history
 
 
+def plot_training_curves(history: dict, path: str | os.PathLike, title: str) -> None:
+    """PNG of the train / validation loss of the four effect dimensions, written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tr, va = np.array(history["train_dims"]), np.array(history["val_dims"])
+    fig, axes = plt.subplots(1, 4, figsize=(14, 3.2))
+    for i, (ax, name) in enumerate(zip(axes, EFFECT_NAMES)):
+        ax.plot(history["epoch"], tr[:, i], label="train")
+        ax.plot(history["epoch"], va[:, i], label="validation")
+        ax.set_title(f"{name} ({'BCE' if name == 'crash' else 'MSE, standardised'})")
+        ax.set_xlabel("epoch")
+        ax.set_yscale("log")
+    axes[0].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
 # ------------------------------------------------------------------ metrics
 def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
     """Area under the ROC curve (Mann-Whitney U with tie-averaged ranks); nan if one class only."""

@@ -19,32 +19,6 @@ from omegaconf import DictConfig, OmegaConf
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 
-def plot_curves(history: dict, path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from gapl.effects import EFFECT_NAMES
-
-    tr, va = np.array(history["train_dims"]), np.array(history["val_dims"])
-    fig, axes = plt.subplots(1, 4, figsize=(14, 3.2))
-    for i, (ax, name) in enumerate(zip(axes, EFFECT_NAMES)):
-        ax.plot(history["epoch"], tr[:, i], label="train")
-        ax.plot(history["epoch"], va[:, i], label="validation")
-        ax.set_title(f"{name} ({'BCE' if name == 'crash' else 'MSE, standardised'})")
-        ax.set_xlabel("epoch")
-        ax.set_yscale("log")
-    axes[0].legend()
-    fig.suptitle(title)
-    fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-
-
 def run(cfg: dict) -> dict:
     import torch
     from torchrl.record.loggers import CSVLogger
@@ -52,7 +26,7 @@ def run(cfg: dict) -> dict:
     from gapl.envs import FEATURES
     from gapl.grounder import GrounderConfig
     from gapl.grounder_train import (
-        TrainConfig, effect_metrics, predict, save_grounder, split_by_episode, train_grounder,
+        TrainConfig, effect_metrics, plot_training_curves, predict, save_grounder, split_by_episode, train_grounder,
     )
     from gapl.io import atomic_write_json
     from gapl.warmup import load_warmup
@@ -61,8 +35,9 @@ def run(cfg: dict) -> dict:
     if meta["config"]["scenario"] != cfg["scenario"]:
         raise ValueError(f"scenario={cfg['scenario']!r} but the dataset at {cfg['data']!r} is {meta['config']['scenario']!r}")
     tcfg = TrainConfig(**cfg["train"])
-    obs, eff = data["observation"].as_tensor().clone(), data["effects"].as_tensor().clone()
-    tr, va = split_by_episode(data["episode"].as_tensor(), tcfg.val_fraction, tcfg.seed)
+    data = data.to_tensordict()  # into memory: the warm-up set is small
+    obs, eff = data["observation"], data["effects"]
+    tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
     if cfg.get("limit_samples") is not None:
         tr = tr[: max(1, int(cfg["limit_samples"]) // 5)]
     mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2], **cfg["model"])
@@ -87,7 +62,7 @@ def run(cfg: dict) -> dict:
     }
     save_grounder(out / "grounder.pt", model, provenance)
     atomic_write_json(out / "metrics.json", {"val_metrics": metrics, "history": history, **provenance})
-    plot_curves(history, out / "curves.png", f"grounder ({mcfg.arch}) on {cfg['scenario']}: {len(tr)} train states")
+    plot_training_curves(history, out / "curves.png", f"grounder ({mcfg.arch}) on {cfg['scenario']}: {len(tr)} train states")
     return provenance
 
 
