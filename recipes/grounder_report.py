@@ -119,7 +119,7 @@ def write_markdown(cfg: dict, results: dict) -> None:
         f"Command: `{results['command']}`",
         "",
         f"Test set: {results['test_states']} held-out states x 5 actions from independent episodes "
-        f"(`{cfg["test_data"]}`, seed {results["test_seed"]}, vs seed {results["data"]["seed"]} for training); targets are single perturbed "
+        f"(`{cfg['test_data']}`, seed {results['test_seed']}, vs seed {results['data']['seed']} for training); targets are the mean of K perturbed "
         f"rollouts (K = {results['data']['num_rollouts']}, L = {results['data']['horizon']}).",
         "",
         f"### Transformer vs baselines, warm-up {sizes[-1]} samples",
