@@ -9,7 +9,9 @@ from gapl.envs.scenarios import (
     highway_core,
     make_env,
     make_gym_env,
+    observation_ranges,
     scenario_config,
+    scenario_metadata,
 )
 
 __all__ = [
@@ -21,5 +23,7 @@ __all__ = [
     "highway_core",
     "make_env",
     "make_gym_env",
+    "observation_ranges",
     "scenario_config",
+    "scenario_metadata",
 ]

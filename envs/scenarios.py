@@ -13,7 +13,11 @@
 * info keys that reach the tensordict, cast to numpy (TorchRL's default info reader fails on
   highway-env's plain Python bools and floats): ``crashed``, ``speed`` [m/s],
   ``ego_acceleration`` [m/s^2], ``ego_steering`` [rad], ``reward_components`` (a vector in
-  :data:`REWARD_COMPONENTS` order, 0 where a scenario has no such term).
+  :data:`REWARD_COMPONENTS` order, 0 where a scenario has no such term); and the scene facts
+  the LLM prompt needs but the observation lacks: ``ego_position`` [m, world frame],
+  ``ego_heading`` [rad], ``ego_lane`` (index of the ego's lane on its road segment, 0 = leftmost),
+  ``lanes_count`` (lanes on that segment), ``can_lane_left`` / ``can_lane_right`` (a lane exists
+  on that side).
 
 The highway scenario is based on ``highway-fast-v0`` by default (sim 5 Hz, 20 vehicles):
 ``highway-v0`` runs at ~5 steps/s on this CPU, too slow to train here. Pass
@@ -56,7 +60,10 @@ REWARD_COMPONENTS: tuple[str, ...] = (
 )
 """Union of the reward terms highway-env reports in ``info["rewards"]`` over the 4 scenarios."""
 
-INFO_KEYS: tuple[str, ...] = ("crashed", "speed", "ego_acceleration", "ego_steering", "reward_components")
+INFO_KEYS: tuple[str, ...] = (
+    "crashed", "speed", "ego_acceleration", "ego_steering", "reward_components",
+    "ego_position", "ego_heading", "ego_lane", "lanes_count", "can_lane_left", "can_lane_right",
+)
 
 LANES_COUNT_CHOICES = (2, 3, 4)
 _LANE_SCENARIOS = ("highway",)  # merge-v0 has a fixed two-lane main road
@@ -144,10 +151,23 @@ class GAPLInfoWrapper(gym.Wrapper):
         self.scenario = scenario
 
     def _info(self, info: dict[str, Any]) -> dict[str, Any]:
-        vehicle = self.env.unwrapped.vehicle
+        core = self.env.unwrapped
+        vehicle = core.vehicle
         acc, steer = ego_control(vehicle)
         rewards = info.get("rewards", {})
+        lane_index = vehicle.lane_index
+        try:
+            lanes = len(core.road.network.graph[lane_index[0]][lane_index[1]])
+        except (KeyError, TypeError):
+            lanes = 1
+        lane = int(lane_index[2]) if lane_index is not None else 0
         return {
+            "ego_position": np.asarray(vehicle.position, dtype=np.float32),
+            "ego_heading": np.asarray(vehicle.heading, dtype=np.float32),
+            "ego_lane": np.asarray(lane, dtype=np.int64),
+            "lanes_count": np.asarray(lanes, dtype=np.int64),
+            "can_lane_left": np.asarray(lane > 0),
+            "can_lane_right": np.asarray(lane < lanes - 1),
             "crashed": np.asarray(bool(info.get("crashed", vehicle.crashed))),
             "speed": np.asarray(info.get("speed", vehicle.speed), dtype=np.float32),
             "ego_acceleration": np.asarray(acc, dtype=np.float32),
@@ -186,6 +206,12 @@ def info_spec():
         ego_acceleration=Unbounded((), dtype=torch.float32),
         ego_steering=Unbounded((), dtype=torch.float32),
         reward_components=Unbounded((len(REWARD_COMPONENTS),), dtype=torch.float32),
+        ego_position=Unbounded((2,), dtype=torch.float32),
+        ego_heading=Unbounded((), dtype=torch.float32),
+        ego_lane=Unbounded((), dtype=torch.int64),
+        lanes_count=Unbounded((), dtype=torch.int64),
+        can_lane_left=Unbounded((), dtype=torch.bool),
+        can_lane_right=Unbounded((), dtype=torch.bool),
         shape=(),
     )
 
@@ -205,6 +231,44 @@ def make_env(scenario: str, *, seed: int | None = None, device: str = "cpu", **k
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+def observation_ranges(scenario: str, config: dict[str, Any]) -> dict[str, list[float]]:
+    """The ``[min, max]`` that each normalised observation feature maps to ``[-1, 1]`` (metres, m/s).
+
+    Roundabout and intersection set them in their config; highway and merge use highway-env's
+    defaults, computed from the number of lanes beside the ego (as ``KinematicObservation`` does).
+    """
+    from highway_env.road.lane import AbstractLane
+    from highway_env.vehicle.kinematics import Vehicle
+
+    ranges = config["observation"].get("features_range")
+    if ranges:
+        return {k: [float(v[0]), float(v[1])] for k, v in ranges.items()}
+    lanes = config.get("lanes_count", 2) if scenario == "highway" else 2
+    width = AbstractLane.DEFAULT_WIDTH * lanes
+    return {
+        "x": [-5.0 * Vehicle.MAX_SPEED, 5.0 * Vehicle.MAX_SPEED],
+        "y": [-width, width],
+        "vx": [-2.0 * Vehicle.MAX_SPEED, 2.0 * Vehicle.MAX_SPEED],
+        "vy": [-2.0 * Vehicle.MAX_SPEED, 2.0 * Vehicle.MAX_SPEED],
+    }
+
+
+def scenario_metadata(scenario: str, **knobs: Any) -> dict[str, Any]:
+    """Static facts about a configured scenario that renderers need (JSON-serialisable)."""
+    env_id, config = scenario_config(scenario, **knobs)
+    return {
+        "scenario": scenario,
+        "env_id": env_id,
+        "features": list(FEATURES),
+        "features_range": observation_ranges(scenario, config),
+        "absolute": bool(config["observation"].get("absolute", False)),
+        "target_speeds": [float(v) for v in config["action"].get("target_speeds", [20.0, 25.0, 30.0])],
+        "policy_frequency": int(config["policy_frequency"]),
+        "lanes_count": int(config.get("lanes_count", 2 if scenario == "merge" else 1)),
+        "reward_speed_range": [float(v) for v in config.get("reward_speed_range", [20, 30])],
+    }
 
 
 def highway_core(env: Any):

@@ -3,10 +3,16 @@
 Each paper component is one transform; the keys they write are documented constants:
 
 * :class:`GrounderTransform` -> ``GRO_EFFECTS_KEY = ("gapl", "gro_effects")``, ``[..., 5, 4]``
+* :class:`LLMEffectTransform` -> ``LLM_EFFECTS_KEY = ("gapl", "llm_effects")`` ``[..., 5, 4]``,
+  ``LLM_VALID_KEY`` ``[...]`` bool, ``LLM_CANDIDATES_KEY`` ``[..., 5]`` bool
 
-``LLMEffectTransform``, ``DistillerTransform`` and ``ShapedRewardTransform`` land with their issues.
+``DistillerTransform`` and ``ShapedRewardTransform`` land with their issue.
 """
 
 from gapl.transforms.grounder import GRO_EFFECTS_KEY, GrounderTransform
+from gapl.transforms.llm import LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY, LLMEffectTransform
 
-__all__ = ["GRO_EFFECTS_KEY", "GrounderTransform"]
+__all__ = [
+    "GRO_EFFECTS_KEY", "GrounderTransform",
+    "LLM_CANDIDATES_KEY", "LLM_EFFECTS_KEY", "LLM_VALID_KEY", "LLMEffectTransform",
+]
