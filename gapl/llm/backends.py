@@ -51,7 +51,7 @@ def _pair_crash(lon: float, lat: float, ulon: float, ulat: float, horizon_s: flo
     denom = a * ulon**2 + b * ulat**2
     t = 0.0 if denom < 1e-9 else min(max(-(a * lon * ulon + b * lat * ulat) / denom, 0.0), horizon_s)
     d = math.sqrt(a * (lon + ulon * t) ** 2 + b * (lat + ulat * t) ** 2)
-    return 1.0 / (1.0 + math.exp(4.0 * (d - 1.6)))
+    return 1.0 / (1.0 + math.exp(6.0 * (d - 1.2)))
 
 
 def rule_based_effects(data: dict[str, Any]) -> list[dict[str, Any]]:

@@ -146,6 +146,7 @@ class LLMEffectEvaluator:
         from gapl.llm.backends import register_backends
 
         register_backends()
+        litellm.suppress_debug_info = True  # no "Provider List" banners on stdout
         self.config = config
         self.litellm = litellm
         self.counters = LLMCounters()

@@ -110,10 +110,17 @@ def render_online_data(
         }
         if lateral:
             v["lane_offset"] = int(round(dy[i] / LANE_WIDTH))  # -1 = one lane to the left
-        closing = -dvx[i] if dx[i] > 0 else dvx[i]
-        gap = abs(dx[i]) - VEHICLE_LENGTH
-        if (not lateral or abs(dy[i]) < LANE_WIDTH / 2) and closing > 0.1 and gap > 0:
-            v["ttc_s"] = _q(gap / closing, 1.0 if q else None)
+        if lateral:  # time to collision with a leader / follower in the ego lane
+            closing = -dvx[i] if dx[i] > 0 else dvx[i]
+            gap = abs(dx[i]) - VEHICLE_LENGTH
+            if abs(dy[i]) < LANE_WIDTH / 2 and closing > 0.1 and gap > 0:
+                v["ttc_s"] = _q(gap / closing, 1.0 if q else None)
+        else:  # curved roads: closest approach at constant relative velocity, if approaching
+            u2 = dvx[i] ** 2 + dvy[i] ** 2
+            t = -(dx[i] * dvx[i] + dy[i] * dvy[i]) / u2 if u2 > 1e-6 else -1.0
+            if 0 < t <= horizon / metadata["policy_frequency"]:
+                v["closest_in_s"] = _q(t, 1.0 if q else None)
+                v["closest_m"] = _q(math.hypot(dx[i] + dvx[i] * t, dy[i] + dvy[i] * t), q.position if q else None)
         vehicles.append((dist, v))
     vehicles.sort(key=lambda t: t[0])
     if q:
@@ -133,7 +140,9 @@ def render_online_data(
             "reward_speed_range": [lo, hi],
             "notes": ROAD_NOTES[metadata["scenario"]].format(lo=lo, hi=hi),
         },
-        "units": "metres, m/s, seconds; dx > 0 ahead, dy < 0 to the left (lane_offset -1 = left lane)",
+        "units": ("metres, m/s, seconds; dx, dy, dvx, dvy: other minus ego"
+                  + ("; x along the road, dx > 0 ahead, dy < 0 to the left (lane_offset -1 = left lane)" if lateral
+                     else "; world frame (ego heading given in degrees)")),
     }
 
 

@@ -1,0 +1,100 @@
+"""A small OpenAI-compatible chat-completions server on 127.0.0.1 for tests (no network).
+
+``FakeOpenAI(script)`` serves ``POST /v1/chat/completions``. Each request pops the next entry of
+``script`` (then ``default``):
+
+* ``"ok"``: answer with the rule-based estimator's JSON for the prompt (``n`` choices)
+* ``"text:<content>"``: answer with that content
+* ``"500"``, ``"429"`` (with ``Retry-After: 0``), ``"400"``: that status
+* ``"sleep:<s>"``: wait that long, then answer ``ok`` (a client timeout)
+* ``"truncate"``: send half of a valid body and close the connection
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+
+class FakeOpenAI:
+    def __init__(self, script=None, default="ok"):
+        self.script = list(script or [])
+        self.default = default
+        self.requests: list[dict] = []
+        self.headers: list[dict] = []
+        self._lock = threading.Lock()
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *args):
+                pass
+
+            def do_POST(self):
+                try:
+                    self._post()
+                except (BrokenPipeError, ConnectionResetError):  # the client gave up (timeout test)
+                    pass
+
+            def _post(self):
+                length = int(self.headers.get("Content-Length", 0))
+                body = json.loads(self.rfile.read(length) or b"{}")
+                with server._lock:
+                    server.requests.append(body)
+                    server.headers.append(dict(self.headers))
+                    action = server.script.pop(0) if server.script else server.default
+                if action.startswith("sleep:"):
+                    time.sleep(float(action.split(":", 1)[1]))
+                    action = "ok"
+                if action in ("500", "429", "400"):
+                    payload = json.dumps({"error": {"message": f"fake {action}", "type": "fake"}}).encode()
+                    self.send_response(int(action))
+                    if action == "429":
+                        self.send_header("Retry-After", "0")
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(payload)))
+                    self.end_headers()
+                    self.wfile.write(payload)
+                    return
+                if action.startswith("text:"):
+                    content = action[5:]
+                else:
+                    from gapl.llm.backends import rule_based_effects
+                    from gapl.llm.prompt import extract_online_data
+
+                    prompt = body["messages"][-1]["content"]
+                    effects = rule_based_effects(extract_online_data(prompt))
+                    wrapped = body.get("response_format", {}).get("type") == "json_object"
+                    content = json.dumps({"effects": effects} if wrapped else effects)
+                n = int(body.get("n") or 1)
+                payload = json.dumps({
+                    "id": "chatcmpl-fake", "object": "chat.completion", "created": int(time.time()),
+                    "model": body.get("model", "fake"),
+                    "choices": [{"index": i, "message": {"role": "assistant", "content": content},
+                                 "finish_reason": "stop"} for i in range(n)],
+                    "usage": {"prompt_tokens": 100, "completion_tokens": 50, "total_tokens": 150},
+                }).encode()
+                self.send_response(200)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(payload)))
+                self.end_headers()
+                if action == "truncate":
+                    self.wfile.write(payload[: len(payload) // 2])
+                    self.wfile.flush()
+                    self.close_connection = True
+                    return
+                self.wfile.write(payload)
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.port = self.httpd.server_address[1]
+        self.api_base = f"http://127.0.0.1:{self.port}/v1"
+        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.httpd.shutdown()
+        self.httpd.server_close()
