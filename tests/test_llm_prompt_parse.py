@@ -64,9 +64,10 @@ def test_quantized_rendering_merges_nearby_states():
                            quantize=True)
     b = render_online_data(highway_obs([(100, 4, 24, 0), (19.4, -0.2, -3.6, 0)]),
                            dict(SCENE, speed=23.8, ego_position=np.array([101.0, 4.2])), META, 10, quantize=True)
-    assert a == b
-    far = render_online_data(highway_obs([(100, 4, 25, 0), (90, 0, 0, 0)]), SCENE, META, 10, quantize=True)
-    assert far["vehicles"] == []  # beyond 60 m is dropped
+    assert a == b and "x" not in a["ego"]  # the straight highway's absolute position is left out
+    assert a["vehicles"][0]["dx"] == 20.0 and a["ego"]["speed"] == 24.0  # 10 m and 4 m/s bins
+    far = render_online_data(highway_obs([(100, 4, 25, 0), (60, 0, 0, 0)]), SCENE, META, 10, quantize=True)
+    assert far["vehicles"] == []  # beyond 50 m is dropped
 
 
 def test_prompt_has_appendix_b_structure_and_round_trips():

@@ -34,7 +34,10 @@ from gapl.llm.prompt import build_prompt
 log = logging.getLogger("gapl.llm")
 
 DEFAULT_MODEL = "gapl-rules/v1"
-OFFLINE_PROVIDERS = {"gapl-rules": "rule-based effect estimator (not a language model)"}
+OFFLINE_PROVIDERS = {
+    "gapl-rules": "rule-based effect estimator (not a language model)",
+    "local": "local LLM in-process via llama-cpp-python",
+}
 
 
 @dataclass(frozen=True)
@@ -146,6 +149,10 @@ class LLMEffectEvaluator:
         from gapl.llm.backends import register_backends
 
         register_backends()
+        if config.provider == "local":
+            from gapl.llm.local import register_local
+
+            register_local()
         litellm.suppress_debug_info = True  # no "Provider List" banners on stdout
         self.config = config
         self.litellm = litellm

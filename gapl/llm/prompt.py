@@ -4,8 +4,8 @@
 ``gapl.envs`` info keys) and the scenario metadata (:func:`gapl.envs.scenario_metadata`). It
 returns a compact JSON-able dict (ego, nearby vehicles, road structure, horizon) and
 :func:`summarize` a short text summary. :func:`build_prompt` fills the Appendix B template with
-both. With ``quantize=True`` positions, speeds and angles are rounded to coarse bins and distant
-vehicles dropped: nearby states then share a prompt, which raises the cache hit rate (the cost in
+both. With ``quantize=True`` positions, speeds and angles are rounded to coarse bins, distant
+vehicles are dropped and, on the homogeneous highway, the ego's absolute position is left out: nearby states then share a prompt, which raises the cache hit rate (the cost in
 estimate error is measured in ``docs/llm.md``).
 """
 
@@ -42,11 +42,12 @@ ROAD_NOTES = {
 class Quantization:
     """Bin sizes of the quantized rendering (used when ``quantize=True``)."""
 
-    position: float = 5.0  # [m]
-    speed: float = 2.0  # [m/s]
-    heading: float = 15.0  # [deg]
-    max_distance: float = 60.0  # [m]; farther vehicles are dropped
-    max_vehicles: int = 5
+    position: float = 10.0  # [m], other vehicles' relative position
+    speed: float = 4.0  # [m/s]
+    heading: float = 30.0  # [deg]
+    ego_position: float = 10.0  # [m], ego position on curved roads and merge (dropped on the homogeneous highway)
+    max_distance: float = 50.0  # [m]; farther vehicles are dropped
+    max_vehicles: int = 4
 
 
 def _q(value: float, step: float | None) -> float:
@@ -89,14 +90,12 @@ def render_online_data(
     lanes = int(scene["lanes_count"])
     lateral = metadata["scenario"] in ("highway", "merge")  # y is the lateral axis of a straight road
     heading = math.degrees(float(scene["ego_heading"]))
-    ego = {
-        "lane": int(scene["ego_lane"]),
-        "lanes_on_road": lanes,
-        "x": _q(scene["ego_position"][0], q.position if q else None),
-        "y": _q(scene["ego_position"][1], q.position if q else None),
-        "speed": _q(scene["speed"], q.speed if q else None),
-        "heading_deg": _q(heading, q.heading if q else None),
-    }
+    ego = {"lane": int(scene["ego_lane"]), "lanes_on_road": lanes}
+    if not (q and metadata["scenario"] == "highway"):  # a straight highway looks the same everywhere
+        ego["x"] = _q(scene["ego_position"][0], q.ego_position if q else None)
+        ego["y"] = _q(scene["ego_position"][1], q.ego_position if q else None)
+    ego["speed"] = _q(scene["speed"], q.speed if q else None)
+    ego["heading_deg"] = _q(heading, q.heading if q else None)
     vehicles = []
     for i in np.nonzero(obs[1:, 0] > 0.5)[0]:
         dist = math.hypot(dx[i], dy[i])
