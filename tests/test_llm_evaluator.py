@@ -217,3 +217,18 @@ def test_transform_batched_under_parallel_env(tmp_path):
         penv.close()
     assert td["next", *LLM_EFFECTS_KEY].shape == (2, 3, 5, 4)
     assert penv.transform.counters.steps == 2 * 4  # reset + 3 steps, 2 envs
+
+
+def test_batch_of_four_waits_for_one_round_trip(fake_key):
+    import time
+
+    datas = [scene_data([(100, 4, 25, 0), (10.0 * (i + 2), 0, -1, 0)]) for i in range(4)]
+    with FakeOpenAI(default="sleep:0.6") as srv:
+        ev = LLMEffectEvaluator(LLMConfig(model="openai/fake-model", api_base=srv.api_base, cache_path=None,
+                                          concurrency=4, timeout=5.0))
+        ev.evaluate(datas[:1], 10)  # warm up litellm's client
+        t = time.perf_counter()
+        _, ok = ev.evaluate(datas, 10)
+        elapsed = time.perf_counter() - t
+    assert ok.all() and len(srv.requests) == 5
+    assert elapsed < 1.5, f"4 concurrent requests of 0.6 s took {elapsed:.2f} s"
