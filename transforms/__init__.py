@@ -6,13 +6,17 @@ Each paper component is one transform; the keys they write are documented consta
 * :class:`LLMEffectTransform` -> ``LLM_EFFECTS_KEY = ("gapl", "llm_effects")`` ``[..., 5, 4]``,
   ``LLM_VALID_KEY`` ``[...]`` bool, ``LLM_CANDIDATES_KEY`` ``[..., 5]`` bool
 
-``DistillerTransform`` and ``ShapedRewardTransform`` land with their issue.
+* :class:`DistillerTransform` -> ``U_LLM_KEY = ("gapl", "u_llm")``, ``U_GRO_KEY = ("gapl", "u_gro")``
+* :class:`ShapedRewardTransform` -> ``reward`` (shaped) and ``ENV_REWARD_KEY = ("gapl", "env_reward")``
 """
+
+from gapl.transforms.decision import ENV_REWARD_KEY, U_GRO_KEY, U_LLM_KEY, DistillerTransform, ShapedRewardTransform
 
 from gapl.transforms.grounder import GRO_EFFECTS_KEY, GrounderTransform
 from gapl.transforms.llm import LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY, LLMEffectTransform
 
 __all__ = [
+    "ENV_REWARD_KEY", "U_GRO_KEY", "U_LLM_KEY", "DistillerTransform", "ShapedRewardTransform",
     "GRO_EFFECTS_KEY", "GrounderTransform",
     "LLM_CANDIDATES_KEY", "LLM_EFFECTS_KEY", "LLM_VALID_KEY", "LLMEffectTransform",
 ]

@@ -1,0 +1,92 @@
+"""Effect-Aware Decision Maker pieces: the utility psi, the distiller D_theta and its loss.
+
+Paper, "Grounding Distiller Module" and "Distiller Training":
+
+* ``psi(o) = Nor(o_R) - w_P o_P - w_E Nor(o_E) - w_C Nor(o_C)`` with ``(w_P, w_E, w_C) = (20, 0.3, 0.2)``.
+  **Comfort sign**: the paper writes ``+ w_C Nor(o_C)`` with the prompt's comfort, a negative sum
+  (larger = more comfortable). gapl's ``o_C`` is the positive discomfort ``sum g_c`` (see
+  ``gapl.effects``), and standardisation is odd (``Nor(-x) = -Nor(x)``), so the same utility reads
+  ``- w_C Nor(o_C)`` here. This is the only place the sign is handled.
+* ``Nor`` of effects is a **fixed** per-dimension standardisation taken from the warm-up data (the
+  grounder checkpoint stores it as ``target_mean`` / ``target_std``); ``o_P`` is a probability and
+  enters un-normalised, as in the paper. ``Nor(r_env)`` is a running standardisation
+  (:class:`RunningNorm`), since per-step env rewards are not in the warm-up data.
+* ``D_theta``: a 3-layer MLP with 32 hidden units from an LLM effect vector (standardised with the
+  same fixed statistics) to a scalar.
+* ``L_Dis = mean over candidate actions of (D_theta(o^LLM) - sg(psi(o^GRO)))^2``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+UTILITY_WEIGHTS = (20.0, 0.3, 0.2)
+"""(w_P, w_E, w_C), Appendix A."""
+
+
+def psi(effects: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, weights=UTILITY_WEIGHTS) -> torch.Tensor:
+    """Utility of effect vectors ``[..., 4]`` -> ``[...]`` (see the module docstring)."""
+    w_p, w_e, w_c = weights
+    nor = (effects - mean) / std
+    return nor[..., 0] - w_p * effects[..., 1] - w_e * nor[..., 2] - w_c * nor[..., 3]
+
+
+class Distiller(nn.Module):
+    """D_theta: 3-layer MLP, 32 hidden units, effect vector ``[..., 4]`` -> scalar ``[...]``."""
+
+    def __init__(self, mean: torch.Tensor, std: torch.Tensor, hidden: int = 32):
+        super().__init__()
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32).clone())
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32).clone().clamp_min(1e-6))
+        self.net = nn.Sequential(nn.Linear(4, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, 1))
+
+    def forward(self, effects: torch.Tensor) -> torch.Tensor:
+        x = (effects - self.mean) / self.std
+        x = torch.cat([x[..., :1], effects[..., 1:2], x[..., 2:]], dim=-1)  # crash stays a probability
+        return self.net(x).squeeze(-1)
+
+
+def distiller_loss(distiller: Distiller, llm_effects: torch.Tensor, gro_effects: torch.Tensor,
+                   mask: torch.Tensor | None = None, weights=UTILITY_WEIGHTS) -> torch.Tensor:
+    """``mean_{masked (state, action)} (D(o^LLM) - sg(psi(o^GRO)))^2``; effects ``[..., 5, 4]``, mask ``[..., 5]``."""
+    target = psi(gro_effects, distiller.mean, distiller.std, weights).detach()
+    err = (distiller(llm_effects) - target) ** 2
+    if mask is None:
+        return err.mean()
+    mask = mask.to(err.dtype)
+    return (err * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+class RunningNorm(nn.Module):
+    """Running standardisation (Welford) of a scalar stream, e.g. ``Nor(r_env)``."""
+
+    def __init__(self, eps: float = 1e-6):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("mean", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("m2", torch.zeros((), dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        x = x.detach().reshape(-1).to(torch.float64)
+        if x.numel() == 0:
+            return
+        n, mean, m2 = self.count, self.mean, self.m2
+        bn, bmean = x.numel(), x.mean()
+        bm2 = ((x - bmean) ** 2).sum()
+        delta = bmean - mean
+        total = n + bn
+        self.mean.copy_(mean + delta * bn / total)
+        self.m2.copy_(m2 + bm2 + delta**2 * n * bn / total)
+        self.count.copy_(total)
+
+    @property
+    def std(self) -> torch.Tensor:
+        var = self.m2 / (self.count - 1) if self.count > 1 else torch.ones((), dtype=torch.float64)
+        return var.clamp_min(self.eps).sqrt()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x.to(torch.float64) - self.mean) / self.std).to(x.dtype)

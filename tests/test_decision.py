@@ -1,0 +1,112 @@
+import numpy as np
+import pytest
+import torch
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from gapl.config import ConfigError
+from gapl.envs import FEATURES, make_env
+from gapl.grounder import GrounderConfig, build_grounder
+from gapl.grounder_train import save_grounder
+from gapl.llm.evaluator import LLMConfig
+from gapl.transforms import (
+    ENV_REWARD_KEY, GRO_EFFECTS_KEY, LLM_EFFECTS_KEY, U_GRO_KEY, U_LLM_KEY, DistillerTransform, GrounderTransform,
+    LLMEffectTransform, ShapedRewardTransform,
+)
+from gapl.utility import Distiller, RunningNorm, distiller_loss, psi
+
+MEAN = torch.tensor([1.0, 0.0, 1.0, 0.0])
+STD = torch.tensor([1.0, 1.0, 2.0, 1.0])
+
+
+def test_psi_hand_computed():
+    o = torch.tensor([2.0, 0.1, 3.0, 1.0])
+    # Nor(R) = 1, Nor(E) = 1, Nor(C) = 1: 1 - 20 * 0.1 - 0.3 * 1 - 0.2 * 1 = -1.5
+    assert psi(o, MEAN, STD).item() == pytest.approx(-1.5)
+    # more discomfort lowers the utility, as a lower comfort does in the paper
+    assert psi(torch.tensor([2.0, 0.1, 3.0, 2.0]), MEAN, STD) < psi(o, MEAN, STD)
+
+
+def test_distiller_shape_and_loss_target_hand_computed():
+    d = Distiller(MEAN, STD)
+    assert sum(isinstance(m, torch.nn.Linear) for m in d.net) == 3 and d.net[0].out_features == 32
+    torch.nn.init.zeros_(d.net[-1].weight)
+    torch.nn.init.constant_(d.net[-1].bias, 0.5)
+    gro = torch.tensor([[2.0, 0.1, 3.0, 1.0], [1.0, 0.0, 1.0, 0.0]]).expand(3, 5, 2, 4)[..., 0, :]  # [3, 5, 4]
+    llm = torch.randn(3, 5, 4)
+    # target psi = -1.5 for every entry: loss = (0.5 + 1.5)^2 = 4
+    assert distiller_loss(d, llm, gro).item() == pytest.approx(4.0)
+    mask = torch.zeros(3, 5, dtype=torch.bool)
+    mask[:, 0] = True
+    assert distiller_loss(d, llm, gro, mask).item() == pytest.approx(4.0)
+
+
+def test_distiller_learns_a_fixed_grounder():
+    torch.manual_seed(0)
+    gro = torch.rand(256, 5, 4) * torch.tensor([5.0, 1.0, 10.0, 10.0])
+    llm = gro * torch.tensor([0.5, 1.0, 2.0, 0.3]) + torch.tensor([1.0, 0.0, -1.0, 2.0]) + 0.05 * torch.randn(256, 5, 4)
+    llm[..., 1] = llm[..., 1].clamp(0, 1)
+    d = Distiller(gro.reshape(-1, 4).mean(0), gro.reshape(-1, 4).std(0))
+    opt = torch.optim.Adam(d.parameters(), lr=3e-3)
+    first = distiller_loss(d, llm, gro).item()
+    for _ in range(300):
+        loss = distiller_loss(d, llm, gro)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.2 * first
+
+
+def test_running_norm_matches_numpy():
+    x = np.random.default_rng(0).normal(3.0, 2.0, size=500)
+    rn = RunningNorm()
+    for chunk in np.array_split(x, 7):
+        rn.update(torch.tensor(chunk))
+    assert rn.mean.item() == pytest.approx(x.mean())
+    assert rn.std.item() == pytest.approx(x.std(ddof=1))
+
+
+@pytest.mark.parametrize("kwargs,match", [(dict(w_llm=1.2), r"w_llm=1.2.*\[0.0, 1.0\]"),
+                                          (dict(w_llm=0.5, w_gro=0.5, w_env=0.5), "sum to 1")])
+def test_shaped_reward_weights_validated(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        ShapedRewardTransform(**kwargs)
+
+
+@pytest.fixture
+def stack(tmp_path):
+    torch.manual_seed(0)
+    model = build_grounder(GrounderConfig(n_vehicles=5, d_model=16, n_heads=2))
+    model.set_normalization(torch.tensor([3.0, 0.0, 5.0, 5.0]), torch.tensor([2.0, 1.0, 10.0, 10.0]))
+    ckpt = tmp_path / "g.pt"
+    save_grounder(ckpt, model, {"scenario": "merge", "features": list(FEATURES)})
+    distiller = Distiller(model.target_mean, model.target_std)
+    env = TransformedEnv(make_env("merge", seed=0, vehicles_count=5), Compose(
+        LLMEffectTransform("merge", LLMConfig(cache_path=str(tmp_path / "c.sqlite"))),
+        GrounderTransform(ckpt, scenario="merge"),
+        DistillerTransform(distiller, alpha=0.9),
+        ShapedRewardTransform(w_llm=0.3, w_gro=0.6, w_env=0.1),
+    ))
+    return env, distiller
+
+
+def test_full_stack_specs_and_shaped_reward_formula(stack):
+    env, distiller = stack
+    check_env_specs(env)
+    dt = env.transform[2]
+    dt.reward_norm.update(torch.tensor([0.2, 0.8, 0.5]))
+    env.transform.eval()  # freeze Nor(r_env) so the formula can be recomputed exactly
+    td = env.rollout(6, break_when_any_done=False)
+    a = td["action"]
+    r_env = td["next", *ENV_REWARD_KEY].squeeze(-1)
+    o_gro = td[GRO_EFFECTS_KEY][torch.arange(len(a)), a]
+    o_llm = td[LLM_EFFECTS_KEY][torch.arange(len(a)), a]
+    nr = (r_env - dt.reward_norm.mean.float()) / dt.reward_norm.std.float()
+    u_gro = 0.9 * psi(o_gro, distiller.mean, distiller.std) + 0.1 * nr
+    with torch.no_grad():
+        u_llm = 0.9 * distiller(o_llm) + 0.1 * nr
+    torch.testing.assert_close(td["next", *U_GRO_KEY].squeeze(-1), u_gro, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(td["next", *U_LLM_KEY].squeeze(-1), u_llm, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(td["next", "reward"].squeeze(-1), 0.1 * r_env + 0.3 * u_llm + 0.6 * u_gro,
+                               rtol=1e-4, atol=1e-5)
+    assert torch.isfinite(td["next", "reward"]).all()

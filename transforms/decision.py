@@ -1,0 +1,119 @@
+"""Effect-Aware Decision Maker as TorchRL transforms: DistillerTransform and ShapedRewardTransform.
+
+Place them after ``LLMEffectTransform`` and ``GrounderTransform`` in a ``Compose``: at each step
+they read the effects written for the state the action was taken in (the step's input
+tensordict) and the env reward of the step (the output), and write:
+
+* ``DistillerTransform``: ``("gapl", "u_llm")`` and ``("gapl", "u_gro")`` for the executed action,
+  ``u_llm = alpha D(o^LLM[a]) + (1 - alpha) Nor(r_env)`` and
+  ``u_gro = alpha psi(o^GRO[a]) + (1 - alpha) Nor(r_env)``; where the LLM answer was invalid,
+  ``u_llm`` falls back to ``u_gro`` (counted in ``llm_fallback_steps``).
+* ``ShapedRewardTransform``: ``reward = w_env r_env + w_llm u_llm + w_gro u_gro`` and the raw env
+  reward under ``("gapl", "env_reward")``.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from gapl.transforms.grounder import GRO_EFFECTS_KEY
+from gapl.transforms.llm import LLM_EFFECTS_KEY, LLM_VALID_KEY
+
+U_LLM_KEY = ("gapl", "u_llm")
+U_GRO_KEY = ("gapl", "u_gro")
+ENV_REWARD_KEY = ("gapl", "env_reward")
+
+
+def _add_reward_keys(spec: Composite, keys, shape) -> Composite:
+    for key in keys:
+        parent = spec
+        for k in key[:-1]:
+            if k not in parent.keys():
+                parent[k] = Composite(shape=spec.shape, device=spec.device)
+            parent = parent[k]
+        spec[key] = Unbounded(shape, dtype=torch.float32, device=spec.device)
+    return spec
+
+
+def _chosen(effects: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """``effects [..., 5, 4]`` at ``action [...]`` -> ``[..., 4]``."""
+    idx = action.long().reshape(*action.shape, 1, 1).expand(*action.shape, 1, effects.shape[-1])
+    return effects.gather(-2, idx).squeeze(-2)
+
+
+class DistillerTransform(Transform):
+    """Grounding distiller: writes the LLM and grounder utilities of the executed action.
+
+    Args:
+        distiller: a :class:`gapl.utility.Distiller` (trained jointly with PPO; used here without grad).
+        alpha: distiller weight (paper 0.9).
+        reward_norm: a :class:`gapl.utility.RunningNorm` for ``Nor(r_env)`` (updated while collecting).
+    """
+
+    def __init__(self, distiller, alpha: float = 0.9, reward_norm=None, weights=None):
+        from gapl.config import check_float
+        from gapl.utility import UTILITY_WEIGHTS, RunningNorm
+
+        super().__init__(in_keys=[LLM_EFFECTS_KEY, GRO_EFFECTS_KEY, "action", "reward"], out_keys=[U_LLM_KEY, U_GRO_KEY])
+        self.alpha = check_float("alpha", alpha, min_value=0.0, max_value=1.0)
+        self.distiller = distiller
+        self.reward_norm = reward_norm if reward_norm is not None else RunningNorm()
+        self.weights = tuple(weights) if weights is not None else UTILITY_WEIGHTS
+        self.llm_fallback_steps = 0
+
+    @torch.no_grad()
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        from gapl.utility import psi
+
+        action = tensordict.get("action")
+        reward = next_tensordict.get("reward")  # [..., 1]
+        if self.training:
+            self.reward_norm.update(reward)
+        nr = self.reward_norm(reward).squeeze(-1)
+        o_llm = _chosen(tensordict.get(LLM_EFFECTS_KEY), action)
+        o_gro = _chosen(tensordict.get(GRO_EFFECTS_KEY), action)
+        u_gro = self.alpha * psi(o_gro, self.distiller.mean, self.distiller.std, self.weights) + (1 - self.alpha) * nr
+        u_llm = self.alpha * self.distiller(o_llm) + (1 - self.alpha) * nr
+        valid = tensordict.get(LLM_VALID_KEY, None)
+        if valid is not None:
+            self.llm_fallback_steps += int((~valid).sum())
+            u_llm = torch.where(valid, u_llm, u_gro)
+        next_tensordict.set(U_LLM_KEY, u_llm.unsqueeze(-1).to(torch.float32))
+        next_tensordict.set(U_GRO_KEY, u_gro.unsqueeze(-1).to(torch.float32))
+        return next_tensordict
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        return _add_reward_keys(reward_spec, self.out_keys, reward_spec["reward"].shape)
+
+
+class ShapedRewardTransform(Transform):
+    """``reward = w_env r_env + w_llm u_llm + w_gro u_gro`` (paper Eq. shaped reward; Appendix F's best
+    default (w_llm, w_gro, w_env) = (0.3, 0.6, 0.1)); the raw reward is kept under ``("gapl", "env_reward")``."""
+
+    def __init__(self, w_llm: float = 0.3, w_gro: float = 0.6, w_env: float = 0.1):
+        from gapl.config import ConfigError, check_float
+
+        super().__init__(in_keys=["reward", U_LLM_KEY, U_GRO_KEY], out_keys=["reward", ENV_REWARD_KEY])
+        self.w_llm = check_float("w_llm", w_llm, min_value=0.0, max_value=1.0)
+        self.w_gro = check_float("w_gro", w_gro, min_value=0.0, max_value=1.0)
+        self.w_env = check_float("w_env", w_env, min_value=0.0, max_value=1.0)
+        if abs(self.w_llm + self.w_gro + self.w_env - 1.0) > 1e-6:
+            raise ConfigError(f"w_llm + w_gro + w_env = {self.w_llm + self.w_gro + self.w_env:g}; the paper's "
+                              "constraint requires they sum to 1")
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        r = next_tensordict.get("reward")
+        next_tensordict.set(ENV_REWARD_KEY, r.clone())
+        shaped = self.w_env * r
+        if self.w_llm:
+            shaped = shaped + self.w_llm * next_tensordict.get(U_LLM_KEY)
+        if self.w_gro:
+            shaped = shaped + self.w_gro * next_tensordict.get(U_GRO_KEY)
+        next_tensordict.set("reward", shaped.to(r.dtype))
+        return next_tensordict
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        return _add_reward_keys(reward_spec, [ENV_REWARD_KEY], reward_spec["reward"].shape)
