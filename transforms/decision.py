@@ -53,12 +53,17 @@ class DistillerTransform(Transform):
         reward_norm: a :class:`gapl.utility.RunningNorm` for ``Nor(r_env)`` (updated while collecting).
     """
 
-    def __init__(self, distiller, alpha: float = 0.9, reward_norm=None, weights=None):
-        from gapl.config import check_float
+    MODES = ("distill", "llm_only", "gro_only")
+
+    def __init__(self, distiller, alpha: float = 0.9, reward_norm=None, weights=None, mode: str = "distill"):
+        from gapl.config import check_choice, check_float
         from gapl.utility import UTILITY_WEIGHTS, RunningNorm
 
         super().__init__(in_keys=[LLM_EFFECTS_KEY, GRO_EFFECTS_KEY, "action", "reward"], out_keys=[U_LLM_KEY, U_GRO_KEY])
         self.alpha = check_float("alpha", alpha, min_value=0.0, max_value=1.0)
+        # distill: the paper; llm_only ("w/o SIM"): no grounder, u_llm = alpha psi(o^LLM) + ...;
+        # gro_only ("w/o LLM"): no LLM, u_llm = u_gro
+        self.mode = check_choice("mode", mode, self.MODES)
         self.distiller = distiller
         self.reward_norm = reward_norm if reward_norm is not None else RunningNorm()
         self.weights = tuple(weights) if weights is not None else UTILITY_WEIGHTS
@@ -73,12 +78,20 @@ class DistillerTransform(Transform):
         if self.training:
             self.reward_norm.update(reward)
         nr = self.reward_norm(reward).squeeze(-1)
-        o_llm = _chosen(tensordict.get(LLM_EFFECTS_KEY), action)
-        o_gro = _chosen(tensordict.get(GRO_EFFECTS_KEY), action)
-        u_gro = self.alpha * psi(o_gro, self.distiller.mean, self.distiller.std, self.weights) + (1 - self.alpha) * nr
-        u_llm = self.alpha * self.distiller(o_llm) + (1 - self.alpha) * nr
+        mean, std = self.distiller.mean, self.distiller.std
+        if self.mode != "llm_only":
+            o_gro = _chosen(tensordict.get(GRO_EFFECTS_KEY), action)
+            u_gro = self.alpha * psi(o_gro, mean, std, self.weights) + (1 - self.alpha) * nr
+        if self.mode == "gro_only":
+            u_llm = u_gro
+        else:
+            o_llm = _chosen(tensordict.get(LLM_EFFECTS_KEY), action)
+            head = psi(o_llm, mean, std, self.weights) if self.mode == "llm_only" else self.distiller(o_llm)
+            u_llm = self.alpha * head + (1 - self.alpha) * nr
+        if self.mode == "llm_only":
+            u_gro = u_llm
         valid = tensordict.get(LLM_VALID_KEY, None)
-        if valid is not None:
+        if valid is not None and self.mode == "distill":
             self.llm_fallback_steps += int((~valid).sum())
             u_llm = torch.where(valid, u_llm, u_gro)
         next_tensordict.set(U_LLM_KEY, u_llm.unsqueeze(-1).to(torch.float32))

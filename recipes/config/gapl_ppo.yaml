@@ -1,0 +1,65 @@
+# GAPL end to end: warm-up data -> grounder -> joint PPO + distiller training -> evaluation summary.
+# Each stage reuses an existing artifact whose config matches. Small default budget (offline LLM
+# default); the paper-size run: python recipes/gapl_ppo.py budget=paper (see README).
+scenario: highway          # highway | merge | roundabout | intersection
+preset: gapl               # gapl | wo_llm | wo_sim | wo_distiller (ablations, paper Table 2)
+seed: 0
+out: runs/gapl_ppo/${scenario}-${preset}-s${seed}
+resume: false              # continue from <out>/checkpoint.pt
+checkpoint_every: 4        # batches between checkpoints
+env:
+  vehicles_count: 10       # N
+  knobs: {}                # lanes_count, vehicles_density, ... (gapl.envs.scenario_config)
+warmup:
+  samples: 2000            # paper: 24000
+  horizon: 10              # L
+  num_rollouts: 1          # K
+  workers: 2
+  out: artifacts/warmup/${scenario}-n${env.vehicles_count}
+grounder:
+  out: artifacts/grounder/${scenario}-n${env.vehicles_count}
+  max_epochs: 60
+  patience: 10
+  lr: 1.0e-4
+llm:
+  model: gapl-rules/v1     # any litellm model string; gapl-rules/v1 is rule-based, not a language model
+  temperature: 0.7
+  n_samples: 3
+  cache_path: artifacts/llm_cache.sqlite
+  quantize: false
+  concurrency: 4
+decision:
+  alpha: 0.9               # distiller weight
+  w_llm: 0.3               # shaped reward weights (Appendix F, best)
+  w_gro: 0.6
+  w_env: 0.1
+  top_n: 5                 # LLM candidate set size
+  mask_actions: false      # restrict the policy to the LLM's candidates
+ppo:
+  num_envs: 4              # parallel envs (Appendix A)
+  frames_per_batch: 256
+  total_frames: 2048       # small budget; paper: 4 envs x 1000 steps per ... (see README)
+  epochs: 4
+  minibatch: 128
+  gamma: 0.95
+  lmbda: 0.95
+  clip: 0.2
+  entropy: 0.1
+  lr: 3.0e-4
+  distiller_lr: 3.0e-3
+  lambda_ppo: 1.0
+  lambda_dis: 1.0
+  seq_len: 4               # frames seen by the Transformer policy
+  d_model: 64
+  max_grad_norm: 0.5
+eval:
+  episodes: 4
+progress: true
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job_logging:
+    root:
+      level: WARNING

@@ -1,0 +1,307 @@
+"""GAPL end to end: ``python recipes/gapl_ppo.py scenario=merge`` (config: recipes/config/gapl_ppo.yaml).
+
+Stages, each reusing an existing artifact whose config matches:
+1. warm-up data (gapl.warmup), 2. grounder (gapl.grounder_train), 3. joint training: clipped PPO
+(TorchRL ``ClipPPOLoss`` + ``GAE``) on the shaped reward with the distiller loss in the same
+optimizer step, L = lambda_PPO L_PPO + lambda_Dis L_Dis, 4. an evaluation summary.
+Checkpoints every ``checkpoint_every`` batches; ``resume=true`` continues after a kill.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+warnings.filterwarnings("ignore", category=DeprecationWarning)
+warnings.filterwarnings("ignore", category=FutureWarning)
+
+
+def stage_warmup(cfg: dict):
+    from gapl.warmup import WarmupConfig, generate_warmup, load_warmup
+
+    w = cfg["warmup"]
+    wcfg = WarmupConfig(scenario=cfg["scenario"], samples=w["samples"], horizon=w["horizon"],
+                        num_rollouts=w["num_rollouts"], vehicles_count=cfg["env"]["vehicles_count"],
+                        env=dict(cfg["env"]["knobs"]), workers=w["workers"], seed=0, out=w["out"])
+    generate_warmup(wcfg, progress=cfg["progress"])
+    return load_warmup(wcfg.out)
+
+
+def stage_grounder(cfg: dict, data, meta) -> Path:
+    from gapl.envs import FEATURES
+    from gapl.grounder import GrounderConfig
+    from gapl.grounder_train import (
+        TrainConfig, effect_metrics, load_grounder, plot_training_curves, predict, save_grounder, split_by_episode,
+        train_grounder,
+    )
+
+    g = cfg["grounder"]
+    out = Path(g["out"])
+    ckpt = out / "grounder.pt"
+    tcfg = TrainConfig(lr=g["lr"], max_epochs=g["max_epochs"], patience=g["patience"])
+    if ckpt.exists():
+        _, old = load_grounder(ckpt, scenario=cfg["scenario"], n_vehicles=cfg["env"]["vehicles_count"])
+        if old.get("data_identity") == meta["identity"] and old.get("data_states") == meta["states"] \
+                and old.get("train_config") == json.loads(json.dumps(tcfg.__dict__)):
+            return ckpt
+    data = data.to_tensordict()
+    obs, eff = data["observation"], data["effects"]
+    tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
+    mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2])
+    model, hist = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, progress=cfg["progress"])
+    metrics = effect_metrics(predict(model, obs[va]).numpy(), eff[va].numpy())
+    save_grounder(ckpt, model, {"scenario": cfg["scenario"], "features": list(FEATURES), "data_identity": meta["identity"],
+                                "data_states": meta["states"], "train_config": tcfg.__dict__, "val_metrics": metrics})
+    plot_training_curves(hist, out / "curves.png", f"grounder on {cfg['scenario']}")
+    return ckpt
+
+
+def _summary_of(batch, key):
+    done = batch["next", "done"].squeeze(-1)
+    if key not in batch["next"].keys(True) or not done.any():
+        return None
+    return batch["next", key].squeeze(-1)[done].float()
+
+
+def stage_train(cfg: dict, ckpt: Path | None, meta, stats, out: Path, stage_times: dict):
+    import torch
+
+    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+    from gapl.pipeline import make_gapl_env
+    from gapl.utility import Distiller, RunningNorm
+
+    p, d = cfg["ppo"], cfg["decision"]
+    torch.manual_seed(cfg["seed"])
+    mean, std = stats
+    distiller, reward_norm = Distiller(mean, std), RunningNorm()
+    uses_llm = cfg["preset"] in ("gapl", "wo_sim")
+    evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"])) if uses_llm else None
+    env = make_gapl_env(
+        cfg["scenario"], preset=cfg["preset"], num_envs=p["num_envs"], grounder_checkpoint=str(ckpt) if ckpt else None,
+        distiller=distiller, reward_norm=reward_norm, alpha=d["alpha"], weights=(d["w_llm"], d["w_gro"], d["w_env"]),
+        top_n=d["top_n"], horizon=cfg["warmup"]["horizon"], seq_len=p["seq_len"],
+        vehicles_count=cfg["env"]["vehicles_count"], env_knobs=dict(cfg["env"]["knobs"]), seed=cfg["seed"],
+        evaluator=evaluator)
+    try:
+        return _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times)
+    except BaseException:
+        if not env.is_closed:
+            env.close()
+        raise
+
+
+def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times):
+    import torch
+    from torchrl.collectors import Collector
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+    from torchrl.record.loggers import CSVLogger
+    from tqdm.auto import tqdm
+
+    from gapl.io import atomic_write_bytes
+    from gapl.policy import make_actor_critic
+    from gapl.transforms import GRO_EFFECTS_KEY, LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY
+    from gapl.utility import distiller_loss
+
+    p, d = cfg["ppo"], cfg["decision"]
+    uses_llm = evaluator is not None
+    n_obs = env.observation_spec["observation"].shape[-2:]
+    actor, critic = make_actor_critic(env.action_spec, p["seq_len"], n_obs[0], n_obs[1], d_model=p["d_model"],
+                                      mask_key=LLM_CANDIDATES_KEY if (d["mask_actions"] and uses_llm) else None)
+    with torch.no_grad():
+        probe = env.reset()
+        actor(probe)
+        critic(probe)
+    loss_mod = ClipPPOLoss(actor, critic, clip_epsilon=p["clip"], entropy_coeff=p["entropy"],
+                           normalize_advantage=True, loss_critic_type="smooth_l1")
+    gae = GAE(gamma=p["gamma"], lmbda=p["lmbda"], value_network=critic, average_gae=False)
+    optim = torch.optim.Adam([{"params": loss_mod.parameters(), "lr": p["lr"]},
+                              {"params": distiller.parameters(), "lr": p["distiller_lr"]}])
+    state_path = out / "checkpoint.pt"
+    start_batch, frames_done = 0, 0
+    if cfg["resume"] and state_path.exists():
+        state = torch.load(state_path, map_location="cpu", weights_only=False)
+        loss_mod.load_state_dict(state["loss"])
+        distiller.load_state_dict(state["distiller"])
+        reward_norm.load_state_dict(state["reward_norm"])
+        optim.load_state_dict(state["optim"])
+        torch.set_rng_state(state["torch_rng"])
+        start_batch, frames_done = state["batch"], state["frames"]
+    remaining = p["total_frames"] - frames_done
+    logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
+    history = json.loads((out / "history.json").read_text()) if (cfg["resume"] and (out / "history.json").exists()) else []
+    t0 = time.time()
+    if remaining > 0:
+        collector = Collector(env, actor, frames_per_batch=p["frames_per_batch"], total_frames=remaining,
+                              auto_register_policy_transforms=False)
+        bar = tqdm(total=p["total_frames"], initial=frames_done, unit="frame", desc=f"{cfg['preset']} {cfg['scenario']}",
+                   disable=not cfg["progress"], dynamic_ncols=True)
+        batch_idx = start_batch
+        for batch in collector:
+            batch_idx += 1
+            frames_done += batch.numel()
+            with torch.no_grad():
+                gae(batch)
+            flat = batch.reshape(-1)
+            stats_ppo, stats_dis = [], []
+            for _ in range(p["epochs"]):
+                perm = torch.randperm(flat.shape[0])
+                for i in range(0, flat.shape[0], p["minibatch"]):
+                    mb = flat[perm[i : i + p["minibatch"]]]
+                    terms = loss_mod(mb)
+                    l_ppo = terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]
+                    total = p["lambda_ppo"] * l_ppo
+                    if cfg["preset"] == "gapl":
+                        mask = mb[LLM_CANDIDATES_KEY] & mb[LLM_VALID_KEY].unsqueeze(-1)
+                        l_dis = distiller_loss(distiller, mb[LLM_EFFECTS_KEY], mb[GRO_EFFECTS_KEY], mask)
+                        total = total + p["lambda_dis"] * l_dis
+                        stats_dis.append(float(l_dis.detach()))
+                    optim.zero_grad()
+                    total.backward()
+                    torch.nn.utils.clip_grad_norm_(list(loss_mod.parameters()) + list(distiller.parameters()),
+                                                   p["max_grad_norm"])
+                    optim.step()
+                    stats_ppo.append(float(l_ppo.detach()))
+            shaped = _summary_of(batch, "episode_reward")
+            raw = _summary_of(batch, ("gapl", "episode_env_reward"))
+            crashed = batch["next", "crashed"][batch["next", "done"].squeeze(-1)]
+            row = {"batch": batch_idx, "frames": frames_done, "loss_ppo": sum(stats_ppo) / len(stats_ppo),
+                   "loss_distiller": sum(stats_dis) / len(stats_dis) if stats_dis else None,
+                   "episode_return_shaped": shaped.mean().item() if shaped is not None else None,
+                   "episode_return_env": (raw if raw is not None else shaped).mean().item() if shaped is not None else None,
+                   "episodes": int(batch["next", "done"].sum()), "crashes": int(crashed.sum()),
+                   "frames_per_s": frames_done / max(time.time() - t0, 1e-9) if start_batch == 0 else None}
+            history.append(row)
+            for k, v in row.items():
+                if isinstance(v, (int, float)) and v is not None:
+                    logger.log_scalar(k, v, step=frames_done)
+            bar.update(batch.numel())
+            bar.set_postfix(ret_env=row["episode_return_env"], ret_shaped=row["episode_return_shaped"])
+            if batch_idx % cfg["checkpoint_every"] == 0 or frames_done >= p["total_frames"]:
+                import io
+
+                buf = io.BytesIO()
+                torch.save({"loss": loss_mod.state_dict(), "distiller": distiller.state_dict(),
+                            "reward_norm": reward_norm.state_dict(), "optim": optim.state_dict(),
+                            "torch_rng": torch.get_rng_state(), "batch": batch_idx, "frames": frames_done,
+                            "config": cfg}, buf)
+                atomic_write_bytes(state_path, buf.getvalue())
+                atomic_write_bytes(out / "history.json", json.dumps(history, indent=1).encode())
+        bar.close()
+        collector.shutdown()
+    else:
+        env.close()
+    stage_times["train_s"] = round(time.time() - t0, 1)
+    counters = evaluator.counters.as_dict() if evaluator else None
+    if evaluator:
+        evaluator.close()
+    return actor, distiller, reward_norm, history, counters
+
+
+def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm, stats):
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+    from gapl.pipeline import make_gapl_env
+
+    d = cfg["decision"]
+    uses_llm = cfg["preset"] in ("gapl", "wo_sim")
+    evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"])) if uses_llm else None
+    env = make_gapl_env(cfg["scenario"], preset=cfg["preset"], num_envs=1, grounder_checkpoint=str(ckpt) if ckpt else None,
+                        distiller=distiller, reward_norm=reward_norm, alpha=d["alpha"],
+                        weights=(d["w_llm"], d["w_gro"], d["w_env"]), top_n=d["top_n"],
+                        horizon=cfg["warmup"]["horizon"], seq_len=cfg["ppo"]["seq_len"],
+                        vehicles_count=cfg["env"]["vehicles_count"], env_knobs=dict(cfg["env"]["knobs"]),
+                        seed=10_000 + cfg["seed"], evaluator=evaluator)
+    env.eval()
+    episodes = []
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        for _ in range(cfg["eval"]["episodes"]):
+            td = env.rollout(10_000, actor, break_when_any_done=True)
+            last = td[-1]["next"]
+            episodes.append({
+                "steps": int(td.shape[0]), "crashed": bool(last["crashed"].item()),
+                "return_shaped": float(last["episode_reward"].item()),
+                "return_env": float(last["gapl", "episode_env_reward"].item()) if ("gapl", "episode_env_reward")
+                in last.keys(True) else float(last["episode_reward"].item()),
+            })
+    env.close()
+    counters = evaluator.counters.as_dict() if evaluator else None
+    return episodes, counters
+
+
+def run(cfg: dict) -> dict:
+    import torch
+
+    from gapl.config import ConfigError, check_choice
+    from gapl.io import atomic_write_json
+    from gapl.llm.evaluator import LLMConfig
+    from gapl.pipeline import PRESETS, preset_weights
+
+    check_choice("preset", cfg["preset"], PRESETS)
+    check_choice("resume", cfg["resume"], (True, False))
+    preset_weights(cfg["preset"], cfg["decision"]["w_llm"], cfg["decision"]["w_gro"], cfg["decision"]["w_env"])
+    llm_cfg = LLMConfig(**cfg["llm"])  # validates before any work
+    for key in ("w_llm", "w_gro", "w_env"):
+        from gapl.config import check_float
+
+        check_float(f"decision.{key}", cfg["decision"][key], min_value=0.0, max_value=1.0)
+    if cfg["ppo"]["frames_per_batch"] % cfg["ppo"]["num_envs"]:
+        raise ConfigError("ppo.frames_per_batch must be a multiple of ppo.num_envs")
+    out = Path(cfg["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    times = {}
+    t = time.time()
+    data, meta = stage_warmup(cfg)
+    times["warmup_s"] = round(time.time() - t, 1)
+    flat = torch.as_tensor(data["effects"].numpy()).reshape(-1, 4)
+    stats = (flat.mean(0), flat.std(0).clamp_min(1e-6))
+    t = time.time()
+    ckpt = stage_grounder(cfg, data, meta) if cfg["preset"] in ("gapl", "wo_llm") else None
+    times["grounder_s"] = round(time.time() - t, 1)
+    actor, distiller, reward_norm, history, train_llm = stage_train(cfg, ckpt, meta, stats, out, times)
+    t = time.time()
+    episodes, eval_llm = stage_eval(cfg, ckpt, actor, distiller, reward_norm, stats)
+    times["eval_s"] = round(time.time() - t, 1)
+    n = len(episodes)
+    summary = {
+        "scenario": cfg["scenario"], "preset": cfg["preset"], "seed": cfg["seed"],
+        "llm_backend": llm_cfg.backend if cfg["preset"] in ("gapl", "wo_sim") else None,
+        "frames": history[-1]["frames"] if history else 0,
+        "eval_episodes": n,
+        "collision_rate": sum(e["crashed"] for e in episodes) / n,
+        "eval_return_env": sum(e["return_env"] for e in episodes) / n,
+        "eval_return_shaped": sum(e["return_shaped"] for e in episodes) / n,
+        "llm_calls_per_step_train": train_llm["calls_per_step"] if train_llm else 0.0,
+        "llm_cache_hit_rate_train": train_llm["cache_hit_rate"] if train_llm else None,
+        "llm_fallbacks_train": train_llm["fallbacks"] if train_llm else None,
+        "stage_seconds": times,
+        "last_batch": history[-1] if history else None,
+    }
+    atomic_write_json(out / "summary.json", {**summary, "episodes": episodes, "llm_train": train_llm, "llm_eval": eval_llm})
+    return summary
+
+
+@hydra.main(version_base=None, config_path="config", config_name="gapl_ppo")
+def main(cfg: DictConfig) -> None:
+    from gapl.config import ConfigError
+
+    values = OmegaConf.to_container(cfg, resolve=True)
+    try:
+        summary = run(values)
+    except (ConfigError, FileNotFoundError, TypeError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    print(json.dumps(summary, indent=1))
+
+
+if __name__ == "__main__":
+    main()
