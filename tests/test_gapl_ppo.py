@@ -1,0 +1,95 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tiny(tmp_path, *extra):
+    return [sys.executable, str(ROOT / "recipes" / "gapl_ppo.py"), "scenario=merge", f"out={tmp_path / 'run'}",
+            "warmup.samples=40", "warmup.workers=1", f"warmup.out={tmp_path / 'wu'}", f"grounder.out={tmp_path / 'g'}",
+            "grounder.max_epochs=2", "ppo.num_envs=2", "ppo.frames_per_batch=32", "ppo.minibatch=16", "ppo.epochs=1",
+            "eval.episodes=1", f"llm.cache_path={tmp_path / 'c.sqlite'}", "progress=false", "env.vehicles_count=5",
+            "ppo.d_model=16", *extra]
+
+
+def test_tiny_run_writes_summary_then_resumes(tmp_path):
+    res = subprocess.run(tiny(tmp_path, "ppo.total_frames=64", "checkpoint_every=1"), cwd=ROOT, capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = tmp_path / "run"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 64 and summary["preset"] == "gapl"
+    assert "rule-based" in summary["llm_backend"]
+    assert 0.0 <= summary["collision_rate"] <= 1.0
+    assert summary["llm_calls_per_step_train"] > 0
+    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert state["frames"] == 64 and state["batch"] == 2
+    history = json.loads((out / "history.json").read_text())
+    assert [h["frames"] for h in history] == [32, 64]
+    # resume with a larger budget: continues from frame 64, does not start over
+    res = subprocess.run(tiny(tmp_path, "ppo.total_frames=96", "checkpoint_every=1", "resume=true"), cwd=ROOT,
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    history = json.loads((out / "history.json").read_text())
+    assert [h["frames"] for h in history] == [32, 64, 96]
+    assert json.loads((out / "summary.json").read_text())["frames"] == 96
+
+
+def test_plain_ppo_preset_runs(tmp_path):
+    res = subprocess.run(tiny(tmp_path, "preset=wo_distiller", "ppo.total_frames=32"), cwd=ROOT, capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["llm_backend"] is None and summary["llm_calls_per_step_train"] == 0.0
+
+
+@pytest.mark.parametrize("override,match", [("preset=fancy", "preset='fancy'"), ("decision.w_llm=1.5", "w_llm=1.5"),
+                                            ("llm.temperature=9", "temperature=9")])
+def test_bad_config_fails_before_work(tmp_path, override, match):
+    res = subprocess.run(tiny(tmp_path, override), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode != 0 and match in res.stderr
+    assert not (tmp_path / "wu").exists()
+
+
+def test_one_optimizer_step_updates_policy_and_distiller(tmp_path):
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    from gapl.envs import FEATURES
+    from gapl.grounder import GrounderConfig, build_grounder
+    from gapl.grounder_train import save_grounder
+    from gapl.llm.evaluator import LLMConfig
+    from gapl.pipeline import make_gapl_env
+    from gapl.policy import make_actor_critic
+    from gapl.transforms import GRO_EFFECTS_KEY, LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY
+    from gapl.utility import Distiller, distiller_loss
+
+    torch.manual_seed(0)
+    g = build_grounder(GrounderConfig(n_vehicles=5, d_model=16, n_heads=2))
+    save_grounder(tmp_path / "g.pt", g, {"scenario": "merge", "features": list(FEATURES)})
+    distiller = Distiller(torch.zeros(4), torch.ones(4))
+    env = make_gapl_env("merge", num_envs=1, grounder_checkpoint=str(tmp_path / "g.pt"), distiller=distiller,
+                        llm_config=LLMConfig(cache_path=str(tmp_path / "c.sqlite")), vehicles_count=5)
+    actor, critic = make_actor_critic(env.action_spec, 4, 5, len(FEATURES), d_model=16)
+    with torch.no_grad():
+        batch = env.rollout(8, actor, break_when_any_done=False)
+        env.close()
+        GAE(gamma=0.95, lmbda=0.95, value_network=critic)(batch)
+    loss = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=0.1)
+    opt = torch.optim.Adam([{"params": loss.parameters(), "lr": 3e-4}, {"params": distiller.parameters(), "lr": 3e-3}])
+    before = {"actor": [p.clone() for p in actor.parameters()], "critic": [p.clone() for p in critic.parameters()],
+              "distiller": [p.clone() for p in distiller.parameters()]}
+    t = loss(batch)
+    total = t["loss_objective"] + t["loss_critic"] + t["loss_entropy"] + distiller_loss(
+        distiller, batch[LLM_EFFECTS_KEY], batch[GRO_EFFECTS_KEY], batch[LLM_CANDIDATES_KEY])
+    opt.zero_grad()
+    total.backward()
+    opt.step()
+    for name, module in (("actor", actor), ("critic", critic), ("distiller", distiller)):
+        changed = any(not torch.equal(a, b) for a, b in zip(before[name], module.parameters()))
+        assert changed, f"{name} parameters did not change"
