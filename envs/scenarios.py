@@ -66,6 +66,25 @@ INFO_KEYS: tuple[str, ...] = (
 )
 
 LANES_COUNT_CHOICES = (2, 3, 4)
+
+
+def _intersection_vehicle_class():
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    class IntersectionIDMVehicle(IDMVehicle):
+        """IDMVehicle for intersection-v0 only.
+
+        highway-env's IntersectionEnv sets ``DISTANCE_WANTED``, ``COMFORT_ACC_MAX`` and
+        ``COMFORT_ACC_MIN`` on the *class* of the other vehicles at every reset, i.e. on
+        ``IDMVehicle`` itself, which silently changes every other scenario created later in the same
+        process (we measured different merge trajectories after an intersection env existed). This
+        subclass takes those writes instead.
+        """
+
+    return IntersectionIDMVehicle
+
+
+IntersectionIDMVehicle = _intersection_vehicle_class()
 _LANE_SCENARIOS = ("highway",)  # merge-v0 has a fixed two-lane main road
 
 
@@ -111,6 +130,8 @@ def scenario_config(
         },
         "action": {"type": "DiscreteMetaAction", "lateral": True, "longitudinal": True},
     }
+    if scenario == "intersection":
+        delta["other_vehicles_type"] = f"{__name__}.IntersectionIDMVehicle"
     if lanes_count is not None:
         if scenario not in _LANE_SCENARIOS:
             raise ValueError(f"lanes_count applies to scenarios {list(_LANE_SCENARIOS)}, not {scenario!r}")

@@ -47,6 +47,18 @@ def test_knobs_take_effect():
     assert core.config["observation"]["features"] == list(FEATURES)
 
 
+def test_intersection_does_not_change_other_scenarios_idm_parameters():
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    before = (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN)
+    env = make_env("intersection", seed=0)
+    env.rollout(2)
+    core = highway_core(env)
+    assert (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN) == before
+    others = [v for v in core.road.vehicles if v is not core.vehicle]
+    assert others and all(type(v).DISTANCE_WANTED == 7 for v in others)  # intersection still gets its values
+
+
 def test_highway_uses_fast_base_by_default():
     assert SCENARIOS["highway"] == "highway-fast-v0"
     assert highway_core(make_env("highway")).config["simulation_frequency"] == 5
