@@ -95,7 +95,6 @@ def bench_rollouts(scenario, n_states, horizon, seed=0, barrier=None):
     env = next(states)
     if barrier is not None:
         barrier.wait()
-    t = time.perf_counter()
     samples, elapsed, stats = 0, 0.0, {"steps": 0}
     while True:
         t0 = time.perf_counter()

@@ -39,7 +39,7 @@ def main():
         "close slower leader": (scene_data([(100, 4, 25, 0), (20, 0, -3, 0)], can_lane_left=False,
                                            can_lane_right=False), lambda e: e[S, 1] < e[F, 1]),
     }
-    print(f"| backend | scene | valid | sensible ranking (crash) | crash per action L/IDLE/R/F/S (mean) | s/call |")
+    print("| backend | scene | valid | sensible ranking (crash) | crash per action L/IDLE/R/F/S (mean) | s/call |")
     print("|---|---|---|---|---|---|")
     for model in ("gapl-rules/v1", a.model):
         runs = 1 if model.startswith("gapl-rules") else a.runs

@@ -150,7 +150,6 @@ def run_episode(cfg: WarmupConfig, episode: int) -> tuple[int, int]:
 
 
 def _worker_init() -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     import warnings
 
     warnings.filterwarnings("ignore")

@@ -10,7 +10,6 @@ Checkpoints every ``checkpoint_every`` batches; ``resume=true`` continues after 
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 import warnings
@@ -70,25 +69,32 @@ def _summary_of(batch, key):
     return batch["next", key].squeeze(-1)[done].float()
 
 
-def stage_train(cfg: dict, ckpt: Path | None, meta, stats, out: Path, stage_times: dict):
+def make_env_for(cfg: dict, ckpt, distiller, reward_norm, evaluator, *, num_envs: int, seed: int):
+    """The preset's transformed env, built from the recipe config (training and evaluation)."""
+    from gapl.pipeline import make_gapl_env
+
+    d = cfg["decision"]
+    return make_gapl_env(
+        cfg["scenario"], preset=cfg["preset"], num_envs=num_envs, grounder_checkpoint=str(ckpt) if ckpt else None,
+        distiller=distiller, reward_norm=reward_norm, alpha=d["alpha"], weights=(d["w_llm"], d["w_gro"], d["w_env"]),
+        top_n=d["top_n"], horizon=cfg["warmup"]["horizon"], seq_len=cfg["ppo"]["seq_len"],
+        vehicles_count=cfg["env"]["vehicles_count"], env_knobs=dict(cfg["env"]["knobs"]), seed=seed,
+        evaluator=evaluator)
+
+
+def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dict):
     import torch
 
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from gapl.pipeline import make_gapl_env
     from gapl.utility import Distiller, RunningNorm
 
-    p, d = cfg["ppo"], cfg["decision"]
+    p = cfg["ppo"]
     torch.manual_seed(cfg["seed"])
     mean, std = stats
     distiller, reward_norm = Distiller(mean, std), RunningNorm()
     uses_llm = cfg["preset"] in ("gapl", "wo_sim")
     evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"])) if uses_llm else None
-    env = make_gapl_env(
-        cfg["scenario"], preset=cfg["preset"], num_envs=p["num_envs"], grounder_checkpoint=str(ckpt) if ckpt else None,
-        distiller=distiller, reward_norm=reward_norm, alpha=d["alpha"], weights=(d["w_llm"], d["w_gro"], d["w_env"]),
-        top_n=d["top_n"], horizon=cfg["warmup"]["horizon"], seq_len=p["seq_len"],
-        vehicles_count=cfg["env"]["vehicles_count"], env_knobs=dict(cfg["env"]["knobs"]), seed=cfg["seed"],
-        evaluator=evaluator)
+    env = make_env_for(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=p["num_envs"], seed=cfg["seed"])
     try:
         return _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times)
     except BaseException:
@@ -205,22 +211,15 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times):
     return actor, distiller, reward_norm, history, counters
 
 
-def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm, stats):
+def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm):
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from gapl.pipeline import make_gapl_env
 
-    d = cfg["decision"]
     uses_llm = cfg["preset"] in ("gapl", "wo_sim")
     evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"])) if uses_llm else None
-    env = make_gapl_env(cfg["scenario"], preset=cfg["preset"], num_envs=1, grounder_checkpoint=str(ckpt) if ckpt else None,
-                        distiller=distiller, reward_norm=reward_norm, alpha=d["alpha"],
-                        weights=(d["w_llm"], d["w_gro"], d["w_env"]), top_n=d["top_n"],
-                        horizon=cfg["warmup"]["horizon"], seq_len=cfg["ppo"]["seq_len"],
-                        vehicles_count=cfg["env"]["vehicles_count"], env_knobs=dict(cfg["env"]["knobs"]),
-                        seed=10_000 + cfg["seed"], evaluator=evaluator)
+    env = make_env_for(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=1, seed=10_000 + cfg["seed"])
     env.eval()
     episodes = []
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
@@ -267,9 +266,9 @@ def run(cfg: dict) -> dict:
     t = time.time()
     ckpt = stage_grounder(cfg, data, meta) if cfg["preset"] in ("gapl", "wo_llm") else None
     times["grounder_s"] = round(time.time() - t, 1)
-    actor, distiller, reward_norm, history, train_llm = stage_train(cfg, ckpt, meta, stats, out, times)
+    actor, distiller, reward_norm, history, train_llm = stage_train(cfg, ckpt, stats, out, times)
     t = time.time()
-    episodes, eval_llm = stage_eval(cfg, ckpt, actor, distiller, reward_norm, stats)
+    episodes, eval_llm = stage_eval(cfg, ckpt, actor, distiller, reward_norm)
     times["eval_s"] = round(time.time() - t, 1)
     n = len(episodes)
     summary = {
