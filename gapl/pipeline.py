@@ -43,6 +43,7 @@ def make_gapl_env(
     reward_norm=None,
     llm_config=None,
     alpha: float = 0.9,
+    utility_baseline: str = "actions",
     weights: tuple[float, float, float] = (0.3, 0.6, 0.1),
     top_n: int = 5,
     horizon: int = 10,
@@ -78,7 +79,8 @@ def make_gapl_env(
         stages.append(GrounderTransform(grounder_checkpoint, scenario=scenario, n_vehicles=vehicles_count))
     if preset != "wo_distiller":
         mode = {"gapl": "distill", "wo_llm": "gro_only", "wo_sim": "llm_only"}[preset]
-        stages.append(DistillerTransform(distiller, alpha=alpha, reward_norm=reward_norm, mode=mode))
+        stages.append(DistillerTransform(distiller, alpha=alpha, reward_norm=reward_norm, mode=mode,
+                                         baseline=utility_baseline))
         stages.append(ShapedRewardTransform(w_llm=w_llm, w_gro=w_gro, w_env=w_env))
         sums = RewardSum(in_keys=["reward", ENV_REWARD_KEY], out_keys=["episode_reward", ("gapl", "episode_env_reward")])
     else:

@@ -14,6 +14,13 @@ Paper, "Grounding Distiller Module" and "Distiller Training":
 * ``D_theta``: a 3-layer MLP with 32 hidden units from an LLM effect vector (standardised with the
   same fixed statistics) to a scalar.
 * ``L_Dis = mean over candidate actions of (D_theta(o^LLM) - sg(psi(o^GRO)))^2``.
+* **Baseline of the executed action's utility** (not in the paper; ``UTILITY_BASELINES``):
+  ``"actions"`` (default) uses ``psi(o[a]) - mean_b psi(o[b])`` over the 5 actions of the same
+  state, ``"none"`` uses ``psi(o[a])`` as written. As written, psi is dominated by ``-20 o_P`` and
+  is about -7 per step in ordinary highway states, so a policy maximising it learns to end
+  episodes early by crashing (measured, docs/decision.md). Subtracting a per-state baseline removes
+  that level without changing which action the utility prefers in a state; whether the agent
+  survives is then decided by the env-reward terms, as in plain PPO.
 """
 
 from __future__ import annotations
@@ -24,12 +31,26 @@ from torch import nn
 UTILITY_WEIGHTS = (20.0, 0.3, 0.2)
 """(w_P, w_E, w_C), Appendix A."""
 
+UTILITY_BASELINES = ("actions", "none")
+"""How the executed action's utility is referenced (module docstring): ``actions`` or ``none``."""
+
 
 def psi(effects: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, weights=UTILITY_WEIGHTS) -> torch.Tensor:
     """Utility of effect vectors ``[..., 4]`` -> ``[...]`` (see the module docstring)."""
     w_p, w_e, w_c = weights
     nor = (effects - mean) / std
     return nor[..., 0] - w_p * effects[..., 1] - w_e * nor[..., 2] - w_c * nor[..., 3]
+
+
+def executed_utility(utilities: torch.Tensor, action: torch.Tensor, baseline: str = "actions") -> torch.Tensor:
+    """Utility of the executed action: ``utilities [..., 5]`` at ``action [...]`` -> ``[...]``, minus the
+    mean over the 5 actions when ``baseline == "actions"``."""
+    chosen = utilities.gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
+    if baseline == "actions":
+        return chosen - utilities.mean(-1)
+    if baseline == "none":
+        return chosen
+    raise ValueError(f"baseline={baseline!r}; allowed: {UTILITY_BASELINES}")
 
 
 class Distiller(nn.Module):

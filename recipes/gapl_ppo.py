@@ -76,7 +76,8 @@ def make_env_for(cfg: dict, ckpt, distiller, reward_norm, evaluator, *, num_envs
     d = cfg["decision"]
     return make_gapl_env(
         cfg["scenario"], preset=cfg["preset"], num_envs=num_envs, grounder_checkpoint=str(ckpt) if ckpt else None,
-        distiller=distiller, reward_norm=reward_norm, alpha=d["alpha"], weights=(d["w_llm"], d["w_gro"], d["w_env"]),
+        distiller=distiller, reward_norm=reward_norm, alpha=d["alpha"], utility_baseline=d["utility_baseline"],
+        weights=(d["w_llm"], d["w_gro"], d["w_env"]),
         top_n=d["top_n"], horizon=cfg["warmup"]["horizon"], seq_len=cfg["ppo"]["seq_len"],
         vehicles_count=cfg["env"]["vehicles_count"], env_knobs=dict(cfg["env"]["knobs"]), seed=seed,
         evaluator=evaluator)
@@ -247,6 +248,9 @@ def run(cfg: dict) -> dict:
 
     check_choice("preset", cfg["preset"], PRESETS)
     check_choice("resume", cfg["resume"], (True, False))
+    from gapl.utility import UTILITY_BASELINES
+
+    check_choice("decision.utility_baseline", cfg["decision"]["utility_baseline"], UTILITY_BASELINES)
     preset_weights(cfg["preset"], cfg["decision"]["w_llm"], cfg["decision"]["w_gro"], cfg["decision"]["w_env"])
     llm_cfg = LLMConfig(**cfg["llm"])  # validates before any work
     for key in ("w_llm", "w_gro", "w_env"):

@@ -13,7 +13,7 @@ from gapl.transforms import (
     ENV_REWARD_KEY, GRO_EFFECTS_KEY, LLM_EFFECTS_KEY, U_GRO_KEY, U_LLM_KEY, DistillerTransform, GrounderTransform,
     LLMEffectTransform, ShapedRewardTransform,
 )
-from gapl.utility import Distiller, RunningNorm, distiller_loss, psi
+from gapl.utility import Distiller, RunningNorm, distiller_loss, executed_utility, psi
 
 MEAN = torch.tensor([1.0, 0.0, 1.0, 0.0])
 STD = torch.tensor([1.0, 1.0, 2.0, 1.0])
@@ -25,6 +25,23 @@ def test_psi_hand_computed():
     assert psi(o, MEAN, STD).item() == pytest.approx(-1.5)
     # more discomfort lowers the utility, as a lower comfort does in the paper
     assert psi(torch.tensor([2.0, 0.1, 3.0, 2.0]), MEAN, STD) < psi(o, MEAN, STD)
+
+
+def test_executed_utility_baselines_hand_computed():
+    u = torch.tensor([[1.0, 2.0, 3.0, 4.0, 10.0], [-5.0, -5.0, -5.0, -5.0, -5.0]])
+    a = torch.tensor([4, 1])
+    torch.testing.assert_close(executed_utility(u, a, "none"), torch.tensor([10.0, -5.0]))
+    # mean over the 5 actions is 4 and -5: relative utilities 6 and 0
+    torch.testing.assert_close(executed_utility(u, a, "actions"), torch.tensor([6.0, 0.0]))
+    # a state-only offset changes the literal utility but not the relative one
+    torch.testing.assert_close(executed_utility(u - 7.0, a, "actions"), executed_utility(u, a, "actions"))
+    with pytest.raises(ValueError, match="baseline='mean'"):
+        executed_utility(u, a, "mean")
+
+
+def test_distiller_transform_rejects_unknown_baseline():
+    with pytest.raises(ConfigError, match=r"baseline='zero'.*'actions', 'none'"):
+        DistillerTransform(Distiller(MEAN, STD), baseline="zero")
 
 
 def test_distiller_shape_and_loss_target_hand_computed():
@@ -73,8 +90,8 @@ def test_shaped_reward_weights_validated(kwargs, match):
         ShapedRewardTransform(**kwargs)
 
 
-@pytest.fixture
-def stack(tmp_path):
+@pytest.fixture(params=["actions", "none"])
+def stack(tmp_path, request):
     torch.manual_seed(0)
     model = build_grounder(GrounderConfig(n_vehicles=5, d_model=16, n_heads=2))
     model.set_normalization(torch.tensor([3.0, 0.0, 5.0, 5.0]), torch.tensor([2.0, 1.0, 10.0, 10.0]))
@@ -84,27 +101,30 @@ def stack(tmp_path):
     env = TransformedEnv(make_env("merge", seed=0, vehicles_count=5), Compose(
         LLMEffectTransform("merge", LLMConfig(cache_path=str(tmp_path / "c.sqlite"))),
         GrounderTransform(ckpt, scenario="merge"),
-        DistillerTransform(distiller, alpha=0.9),
+        DistillerTransform(distiller, alpha=0.9, baseline=request.param),
         ShapedRewardTransform(w_llm=0.3, w_gro=0.6, w_env=0.1),
     ))
-    return env, distiller
+    return env, distiller, request.param
 
 
 def test_full_stack_specs_and_shaped_reward_formula(stack):
-    env, distiller = stack
+    env, distiller, baseline = stack
     check_env_specs(env)
     dt = env.transform[2]
     dt.reward_norm.update(torch.tensor([0.2, 0.8, 0.5]))
     env.transform.eval()  # freeze Nor(r_env) so the formula can be recomputed exactly
     td = env.rollout(6, break_when_any_done=False)
     a = td["action"]
+    rows = torch.arange(len(a))
     r_env = td["next", *ENV_REWARD_KEY].squeeze(-1)
-    o_gro = td[GRO_EFFECTS_KEY][torch.arange(len(a)), a]
-    o_llm = td[LLM_EFFECTS_KEY][torch.arange(len(a)), a]
-    nr = (r_env - dt.reward_norm.mean.float()) / dt.reward_norm.std.float()
-    u_gro = 0.9 * psi(o_gro, distiller.mean, distiller.std) + 0.1 * nr
+    psi_gro = psi(td[GRO_EFFECTS_KEY], distiller.mean, distiller.std)  # [T, 5]
     with torch.no_grad():
-        u_llm = 0.9 * distiller(o_llm) + 0.1 * nr
+        d_llm = distiller(td[LLM_EFFECTS_KEY])
+    if baseline == "actions":  # relative to the mean over the 5 actions, by hand
+        psi_gro, d_llm = psi_gro - psi_gro.mean(-1, keepdim=True), d_llm - d_llm.mean(-1, keepdim=True)
+    nr = (r_env - dt.reward_norm.mean.float()) / dt.reward_norm.std.float()
+    u_gro = 0.9 * psi_gro[rows, a] + 0.1 * nr
+    u_llm = 0.9 * d_llm[rows, a] + 0.1 * nr
     torch.testing.assert_close(td["next", *U_GRO_KEY].squeeze(-1), u_gro, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(td["next", *U_LLM_KEY].squeeze(-1), u_llm, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(td["next", "reward"].squeeze(-1), 0.1 * r_env + 0.3 * u_llm + 0.6 * u_gro,

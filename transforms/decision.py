@@ -7,7 +7,11 @@ tensordict) and the env reward of the step (the output), and write:
 * ``DistillerTransform``: ``("gapl", "u_llm")`` and ``("gapl", "u_gro")`` for the executed action,
   ``u_llm = alpha D(o^LLM[a]) + (1 - alpha) Nor(r_env)`` and
   ``u_gro = alpha psi(o^GRO[a]) + (1 - alpha) Nor(r_env)``; where the LLM answer was invalid,
-  ``u_llm`` falls back to ``u_gro`` (counted in ``llm_fallback_steps``).
+  ``u_llm`` falls back to ``u_gro`` (counted in ``llm_fallback_steps``). With
+  ``baseline="actions"`` (the default, see ``gapl.utility.UTILITY_BASELINES``) the utility of the
+  executed action is taken relative to the mean utility of the 5 actions in the same state, i.e.
+  ``D(o^LLM[a]) - mean_b D(o^LLM[b])`` and ``psi(o^GRO[a]) - mean_b psi(o^GRO[b])``;
+  ``baseline="none"`` is the paper's formula read literally.
 * ``ShapedRewardTransform``: ``reward = w_env r_env + w_llm u_llm + w_gro u_gro`` and the raw env
   reward under ``("gapl", "env_reward")``.
 """
@@ -38,12 +42,6 @@ def _add_reward_keys(spec: Composite, keys, shape) -> Composite:
     return spec
 
 
-def _chosen(effects: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """``effects [..., 5, 4]`` at ``action [...]`` -> ``[..., 4]``."""
-    idx = action.long().reshape(*action.shape, 1, 1).expand(*action.shape, 1, effects.shape[-1])
-    return effects.gather(-2, idx).squeeze(-2)
-
-
 class DistillerTransform(Transform):
     """Grounding distiller: writes the LLM and grounder utilities of the executed action.
 
@@ -55,15 +53,17 @@ class DistillerTransform(Transform):
 
     MODES = ("distill", "llm_only", "gro_only")
 
-    def __init__(self, distiller, alpha: float = 0.9, reward_norm=None, weights=None, mode: str = "distill"):
+    def __init__(self, distiller, alpha: float = 0.9, reward_norm=None, weights=None, mode: str = "distill",
+                 baseline: str = "actions"):
         from gapl.config import check_choice, check_float
-        from gapl.utility import UTILITY_WEIGHTS, RunningNorm
+        from gapl.utility import UTILITY_BASELINES, UTILITY_WEIGHTS, RunningNorm
 
         super().__init__(in_keys=[LLM_EFFECTS_KEY, GRO_EFFECTS_KEY, "action", "reward"], out_keys=[U_LLM_KEY, U_GRO_KEY])
         self.alpha = check_float("alpha", alpha, min_value=0.0, max_value=1.0)
         # distill: the paper; llm_only ("w/o SIM"): no grounder, u_llm = alpha psi(o^LLM) + ...;
         # gro_only ("w/o LLM"): no LLM, u_llm = u_gro
         self.mode = check_choice("mode", mode, self.MODES)
+        self.baseline = check_choice("baseline", baseline, UTILITY_BASELINES)
         self.distiller = distiller
         self.reward_norm = reward_norm if reward_norm is not None else RunningNorm()
         self.weights = tuple(weights) if weights is not None else UTILITY_WEIGHTS
@@ -71,7 +71,7 @@ class DistillerTransform(Transform):
 
     @torch.no_grad()
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        from gapl.utility import psi
+        from gapl.utility import executed_utility, psi
 
         action = tensordict.get("action")
         reward = next_tensordict.get("reward")  # [..., 1]
@@ -80,14 +80,14 @@ class DistillerTransform(Transform):
         nr = self.reward_norm(reward).squeeze(-1)
         mean, std = self.distiller.mean, self.distiller.std
         if self.mode != "llm_only":
-            o_gro = _chosen(tensordict.get(GRO_EFFECTS_KEY), action)
-            u_gro = self.alpha * psi(o_gro, mean, std, self.weights) + (1 - self.alpha) * nr
+            psi_gro = psi(tensordict.get(GRO_EFFECTS_KEY), mean, std, self.weights)  # [..., 5]
+            u_gro = self.alpha * executed_utility(psi_gro, action, self.baseline) + (1 - self.alpha) * nr
         if self.mode == "gro_only":
             u_llm = u_gro
         else:
-            o_llm = _chosen(tensordict.get(LLM_EFFECTS_KEY), action)
+            o_llm = tensordict.get(LLM_EFFECTS_KEY)
             head = psi(o_llm, mean, std, self.weights) if self.mode == "llm_only" else self.distiller(o_llm)
-            u_llm = self.alpha * head + (1 - self.alpha) * nr
+            u_llm = self.alpha * executed_utility(head, action, self.baseline) + (1 - self.alpha) * nr
         if self.mode == "llm_only":
             u_gro = u_llm
         valid = tensordict.get(LLM_VALID_KEY, None)

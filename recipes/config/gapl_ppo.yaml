@@ -28,8 +28,12 @@ llm:
   cache_path: artifacts/llm_cache.sqlite
   quantize: false
   concurrency: 4
+  api_base: null           # OpenAI-compatible server for openai/<name> models; keys come from the environment
+  max_failure_ratio: 0.5   # stop when more than this share of the last failure_window states fell back
+  failure_window: 50
 decision:
   alpha: 0.9               # distiller weight
+  utility_baseline: actions  # actions: psi(o[a]) - mean_b psi(o[b]); none: psi(o[a]) as written (docs/decision.md)
   w_llm: 0.3               # shaped reward weights (Appendix F, best)
   w_gro: 0.6
   w_env: 0.1
