@@ -1,7 +1,7 @@
 """A small OpenAI-compatible chat-completions server on 127.0.0.1 for tests (no network).
 
 ``FakeOpenAI(script)`` serves ``POST /v1/chat/completions``. Each request pops the next entry of
-``script`` (then ``default``):
+``script``; after that it takes the entries of ``cycle`` in turn (if given), else ``default``:
 
 * ``"ok"``: answer with the rule-based estimator's JSON for the prompt (``n`` choices)
 * ``"text:<content>"``: answer with that content
@@ -19,9 +19,10 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 
 class FakeOpenAI:
-    def __init__(self, script=None, default="ok"):
+    def __init__(self, script=None, default="ok", cycle=None):
         self.script = list(script or [])
         self.default = default
+        self.cycle = list(cycle or [])
         self.requests: list[dict] = []
         self.headers: list[dict] = []
         self._lock = threading.Lock()
@@ -43,7 +44,12 @@ class FakeOpenAI:
                 with server._lock:
                     server.requests.append(body)
                     server.headers.append(dict(self.headers))
-                    action = server.script.pop(0) if server.script else server.default
+                    if server.script:
+                        action = server.script.pop(0)
+                    elif server.cycle:
+                        action = server.cycle[(len(server.requests) - 1) % len(server.cycle)]
+                    else:
+                        action = server.default
                 if action.startswith("sleep:"):
                     time.sleep(float(action.split(":", 1)[1]))
                     action = "ok"

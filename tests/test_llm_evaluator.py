@@ -15,7 +15,7 @@ from fake_openai import FakeOpenAI
 from gapl.actions import ACTION_INDEX
 from gapl.config import ConfigError
 from gapl.llm.cache import ResponseCache
-from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator, LLMFailureRatioError
 from gapl.llm.prompt import render_online_data
 from test_llm_prompt_parse import META, SCENE, highway_obs
 
@@ -84,7 +84,7 @@ def test_cache_shared_across_processes(tmp_path):
     code = textwrap.dedent(f"""
         import json, sys
         sys.path.insert(0, {str(Path(__file__).parent)!r})
-        from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+        from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator, LLMFailureRatioError
         from test_llm_prompt_parse import highway_obs, SCENE, META
         from gapl.llm.prompt import render_online_data
         d = render_online_data(highway_obs([(100, 4, 25, 0), (20, 0, -5, 0)]), SCENE, META, 10)
@@ -166,6 +166,10 @@ def test_invalid_answers_are_retried_then_marked(fake_key):
     (dict(n_samples=0), "n_samples=0"),
     (dict(response_format="xml"), r"response_format='xml'.*\['auto', 'json_object', 'none'\]"),
     (dict(extra={"api_key": "sk-x"}), "API keys are read from the environment"),
+    (dict(max_failure_ratio=1.5), r"max_failure_ratio=1.5.*\[0.0, 1.0\]"),
+    (dict(max_failure_ratio="half"), r"max_failure_ratio='half' must be a number"),
+    (dict(failure_window=0), r"failure_window=0.*\[1, 100000\]"),
+    (dict(max_failures=3), r"llm: unknown key\(s\) \['max_failures'\]; allowed keys: \[.*'max_failure_ratio'"),
 ])
 def test_bad_llm_config(kwargs, match):
     with pytest.raises(ConfigError, match=match):
@@ -232,3 +236,65 @@ def test_batch_of_four_waits_for_one_round_trip(fake_key):
         elapsed = time.perf_counter() - t
     assert ok.all() and len(srv.requests) == 5
     assert elapsed < 1.5, f"4 concurrent requests of 0.6 s took {elapsed:.2f} s"
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]  # closed on exit: nothing listens there
+
+
+def test_connection_refused_is_retried_then_marked(fake_key, tmp_path):
+    d = scene_data([(100, 4, 25, 0), (20, 0, -5, 0)])
+    ev = LLMEffectEvaluator(LLMConfig(model="openai/fake-model", api_base=f"http://127.0.0.1:{_free_port()}/v1",
+                                      timeout=2.0, num_retries=2, backoff=0.01, cache_path=str(tmp_path / "c.sqlite")))
+    effects, ok = ev.evaluate([d], 10)
+    ev.close()
+    c = ev.counters
+    assert not ok[0] and (effects == 0).all()
+    assert (c.calls, c.transport_errors, c.fallbacks) == (3, 3, 1)  # 1 try + 2 retries, then the marked fallback
+    assert len(ResponseCache(tmp_path / "c.sqlite")) == 0  # a failure is never cached
+
+
+def _distinct_states(n):
+    return [scene_data([(100, 4, 25, 0), (12.0 + 3 * i, 0, -1, 0)]) for i in range(n)]
+
+
+def test_failure_ratio_below_limit_keeps_going_and_counts(fake_key):
+    # every third request fails (no transport retries): 1/3 of the states fall back, limit 0.5
+    with FakeOpenAI(cycle=["ok", "ok", "500"]) as srv:
+        ev = LLMEffectEvaluator(LLMConfig(model="openai/fake-model", api_base=srv.api_base, cache_path=None,
+                                          num_retries=0, concurrency=1, max_failure_ratio=0.5, failure_window=6))
+        valid = [bool(ev.evaluate([d], 10)[1][0]) for d in _distinct_states(12)]
+        ev.close()
+    assert valid == [True, True, False] * 4
+    assert ev.counters.fallbacks == 4 and ev.counters.transport_errors == 4
+
+
+def test_failure_ratio_above_limit_stops_with_clear_error(fake_key):
+    states = _distinct_states(6)
+    with FakeOpenAI(default="500") as srv:
+        ev = LLMEffectEvaluator(LLMConfig(model="openai/fake-model", api_base=srv.api_base, cache_path=None,
+                                          num_retries=0, max_failure_ratio=0.5, failure_window=4))
+        for d in states[:3]:  # the window is not full yet: marked fallbacks, training goes on
+            assert not ev.evaluate([d], 10)[1][0]
+        with pytest.raises(LLMFailureRatioError, match=r"llm.max_failure_ratio: 4 of the last 4 LLM evaluations fell "
+                                                       r"back \(ratio 1.00 > max_failure_ratio=0.5; allowed values"):
+            ev.evaluate([states[3]], 10)
+        ev.close()
+    assert ev.counters.fallbacks == 4
+    # 1.0 disables the check
+    with FakeOpenAI(default="500") as srv:
+        ev = LLMEffectEvaluator(LLMConfig(model="openai/fake-model", api_base=srv.api_base, cache_path=None,
+                                          num_retries=0, max_failure_ratio=1.0, failure_window=2))
+        _, ok = ev.evaluate(states, 10)
+        ev.close()
+    assert not ok.any() and ev.counters.fallbacks == 6
+
+
+def test_default_offline_backend_never_trips_the_failure_ratio(rules):
+    _, ok = rules.evaluate(_distinct_states(8), 10)
+    assert ok.all() and rules.counters.fallbacks == 0
+    assert rules.config.max_failure_ratio == 0.5 and rules.config.failure_window == 50

@@ -9,17 +9,22 @@ calls), validates them strictly (:mod:`gapl.llm.parsing`) and averages the valid
 Failures: transport errors (timeouts, 429 with Retry-After, 5xx, refused connections) are retried
 up to ``num_retries`` times with exponential backoff; an answer that does not validate is asked
 again up to ``parse_retries`` times; after that the state gets a **marked fallback**: zeros with
-``valid = False`` and a counter, never a silent zero. API keys come from the environment (litellm
-reads ``OPENAI_API_KEY`` etc. itself); gapl never takes, logs, caches or checkpoints them.
+``valid = False`` and a counter, never a silent zero (training then uses the grounder-only utility
+for that state, see ``DistillerTransform``). A provider that keeps failing stops the run: once
+``failure_window`` states have been evaluated, a share of fallbacks among the last
+``failure_window`` above ``max_failure_ratio`` raises :class:`LLMFailureRatioError`. API keys
+come from the environment (litellm reads ``OPENAI_API_KEY`` etc. itself); gapl never takes, logs,
+caches or checkpoints them.
 """
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures as cf
 import logging
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -56,9 +61,16 @@ class LLMConfig:
             ``json_object`` or ``none``.
         api_base: base URL of an OpenAI-compatible server (``openai/<name>`` models), or None.
         cache_path: sqlite response cache, or None for no cache.
-        quantize: use the quantized state rendering (more cache hits, coarser estimates).
+        quantize: state abstraction of the prompt: ``False`` (exact), ``bins`` (= ``True``) or ``sectors``
+            (``gapl.llm.prompt``; more cache hits, coarser estimates).
         concurrency: simultaneous requests for one batch of states.
         backoff: first retry delay [s].
+        max_failure_ratio: largest tolerated share of fallbacks (states whose answers all failed or
+            were invalid) among the last ``failure_window`` evaluated states; above it
+            :meth:`LLMEffectEvaluator.evaluate` raises :class:`LLMFailureRatioError`. 1.0 disables
+            the check. Default 0.5: a provider that fails every second state is down, not flaky.
+        failure_window: number of most recent evaluated states (cache hits count as successes) the
+            ratio is taken over; the check starts once that many states have been evaluated.
     """
 
     model: str = DEFAULT_MODEL
@@ -71,10 +83,21 @@ class LLMConfig:
     response_format: str = "auto"
     api_base: str | None = None
     cache_path: str | None = "artifacts/llm_cache.sqlite"
-    quantize: bool = False
+    quantize: bool | str = False
     concurrency: int = 4
     backoff: float = 0.5
+    max_failure_ratio: float = 0.5
+    failure_window: int = 50
     extra: dict[str, Any] = field(default_factory=dict)
+
+    def __new__(cls, *args, **kwargs):
+        # an unknown key (e.g. from the recipes' ``llm:`` section) names the allowed keys instead of
+        # a bare "unexpected keyword argument"
+        allowed = [f.name for f in fields(cls)]
+        unknown = sorted(set(kwargs) - set(allowed))
+        if unknown:
+            raise ConfigError(f"llm: unknown key(s) {unknown}; allowed keys: {sorted(allowed)}")
+        return super().__new__(cls)
 
     def __post_init__(self):
         if not isinstance(self.model, str) or "/" not in self.model:
@@ -89,7 +112,13 @@ class LLMConfig:
         check_choice("response_format", self.response_format, ("auto", "json_object", "none"))
         check_int("concurrency", self.concurrency, min_value=1, max_value=64)
         check_float("backoff", self.backoff, min_value=0.0, max_value=60.0)
-        check_choice("quantize", self.quantize, (True, False))
+        from gapl.llm.prompt import QUANTIZE_CHOICES
+
+        check_choice("quantize", self.quantize, QUANTIZE_CHOICES)
+        check_float("max_failure_ratio", self.max_failure_ratio, min_value=0.0, max_value=1.0)
+        check_int("failure_window", self.failure_window, min_value=1, max_value=100_000)
+        if not isinstance(self.extra, dict):
+            raise ConfigError(f"extra={self.extra!r} must be a mapping of extra litellm.completion arguments")
         for secret in ("api_key", "key", "token"):
             if secret in self.extra:
                 raise ConfigError(f"extra.{secret}: API keys are read from the environment, never from config")
@@ -104,6 +133,12 @@ class LLMConfig:
         if self.provider in OFFLINE_PROVIDERS:
             return f"{self.model} ({OFFLINE_PROVIDERS[self.provider]})"
         return self.model
+
+
+class LLMFailureRatioError(ConfigError):
+    """Too many LLM evaluations fell back (``max_failure_ratio`` exceeded); the message gives the
+    observed ratio, the limit and the counters. A :class:`ConfigError` because the usual cause is a
+    wrong ``llm.model`` / ``llm.api_base`` / key, and so that the recipes report it as ``error: ...``."""
 
 
 @dataclass
@@ -162,6 +197,7 @@ class LLMEffectEvaluator:
         self.json_object = self._use_json_object()
         self.use_n = self._supports_n()
         self._pool = cf.ThreadPoolExecutor(config.concurrency, thread_name_prefix="gapl-llm")
+        self._recent: collections.deque[bool] = collections.deque(maxlen=config.failure_window)  # True = fallback
 
     # ----------------------------------------------------------- provider capabilities
     def _supported_params(self) -> list[str] | None:
@@ -280,6 +316,10 @@ class LLMEffectEvaluator:
                 return np.mean(good, axis=0), True
         with self._lock:
             self.counters.fallbacks += 1
+            n_fallbacks = self.counters.fallbacks
+        log.warning("LLM fallback #%d: no valid answer for this state (transport errors so far: %d, invalid "
+                    "answers so far: %d); it gets llm_valid=False and the grounder-only utility", n_fallbacks,
+                    self.counters.transport_errors, self.counters.parse_failures)
         return np.zeros((N_ACTIONS, 4)), False
 
     def evaluate(self, online_data: list[dict], horizon: int) -> tuple[np.ndarray, np.ndarray]:
@@ -291,7 +331,25 @@ class LLMEffectEvaluator:
         results = dict(zip(unique, self._pool.map(self.evaluate_prompt, unique)))
         effects = np.stack([results[p][0] for p in prompts]).astype(np.float32)
         valid = np.array([results[p][1] for p in prompts], dtype=bool)
+        self._recent.extend(not results[p][1] for p in unique)
+        self._check_failure_ratio()
         return effects, valid
+
+    def _check_failure_ratio(self) -> None:
+        cfg = self.config
+        if cfg.max_failure_ratio >= 1.0 or len(self._recent) < cfg.failure_window:
+            return
+        failed = sum(self._recent)
+        ratio = failed / len(self._recent)
+        if ratio > cfg.max_failure_ratio:
+            c = self.counters
+            raise LLMFailureRatioError(
+                f"llm.max_failure_ratio: {failed} of the last {len(self._recent)} LLM evaluations fell back "
+                f"(ratio {ratio:.2f} > max_failure_ratio={cfg.max_failure_ratio:g}; allowed values: numbers in "
+                f"[0, 1], 1 disables the check; window llm.failure_window={cfg.failure_window}). Totals: "
+                f"{c.fallbacks} fallbacks, {c.transport_errors} transport errors, {c.parse_failures} invalid "
+                f"answers, {c.calls} calls, model={cfg.model!r}. Check that the provider (llm.model, llm.api_base, "
+                "the key in the environment) is reachable and the model answers in the requested format.")
 
     def close(self) -> None:
         self._pool.shutdown(wait=False)
