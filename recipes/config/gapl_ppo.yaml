@@ -29,6 +29,8 @@ llm:
   quantize: false
   concurrency: 4
   api_base: null           # OpenAI-compatible server for openai/<name> models; keys come from the environment
+  timeout: 30.0            # seconds per request
+  num_retries: 3           # transport retries per request (exponential backoff, Retry-After honoured)
   max_failure_ratio: 0.5   # stop when more than this share of the last failure_window states fell back
   failure_window: 50
 decision:
