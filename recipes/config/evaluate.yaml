@@ -1,0 +1,38 @@
+# Evaluate a planner (a trained policy or a baseline): python recipes/evaluate.py planner=idm_mobil scenario=merge
+# Planners: idm_mobil | random | ppo | gapl | saycan | reflexion | rollout | world_model (docs/baselines.md).
+# Metrics (docs/metrics.md): collision rate, ADE/FDE against the route centreline at the scenario's
+# reference speed, env return, energy, comfort, decision time and LLM calls per step.
+planner: idm_mobil
+scenario: highway          # highway | merge | roundabout | intersection
+episodes: 4                # per seed
+seeds: [0]                 # fixed evaluation seeds; each (seed, episode) has its own env seed
+workers: 2                 # processes; each builds its own env and planner
+max_steps: null            # cap on decision steps per episode (null: the env's own end)
+checkpoint: null           # ppo / gapl: a recipes/gapl_ppo.py checkpoint.pt; "{seed}" is replaced by each seed
+grounder: artifacts/grounder/${scenario}-n${env.vehicles_count}/grounder.pt  # saycan, rollout, world_model
+env:
+  vehicles_count: 10       # N
+  knobs: {}                # lanes_count, vehicles_density, duration, ... (gapl.envs.scenario_config)
+planner_options:
+  horizon: 10              # L: prompt horizon and rollout length
+  num_rollouts: 1          # K (rollout)
+  top_k: 3                 # LLM candidate set (rollout, world_model); 5 = all actions, no LLM
+  saycan_temperature: 1.0  # softmax of the LLM's rewards (saycan)
+  max_reflections: 3       # reflexion memory
+llm:
+  model: gapl-rules/v1     # any litellm model string; gapl-rules/v1 is rule-based, not a language model
+  temperature: 0.7
+  n_samples: 3
+  cache_path: artifacts/llm_cache.sqlite
+  quantize: false
+  concurrency: 4
+out: runs/evaluate/${scenario}-${planner}
+progress: true
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job_logging:
+    root:
+      level: WARNING

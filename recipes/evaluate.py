@@ -1,0 +1,250 @@
+"""Evaluate any planner: ``python recipes/evaluate.py planner=saycan scenario=merge episodes=10 seeds=[0,1,2]``.
+
+Config: ``recipes/config/evaluate.yaml``; planners: :mod:`gapl.planners` (``docs/baselines.md``);
+metrics: :mod:`gapl.metrics` (``docs/metrics.md``).
+
+Every (seed, episode) pair has a fixed env seed and planner seed, so a run is reproducible whatever
+the number of workers. Episodes are spread over ``workers`` processes (each builds its own env and
+planner); a planner with memory across episodes (Reflexion) runs each seed's episodes in order in
+one process. Actions are deterministic (trained policies: argmax). Writes, atomically:
+
+* ``<out>/episodes.jsonl``: one :class:`gapl.metrics.EpisodeRecord` per line, sorted by (seed,
+  episode), rewritten as results arrive;
+* ``<out>/summary.json``: means and stds (:func:`gapl.metrics.summarize`), the planner's
+  provenance (LLM backend, checkpoints) and the config;
+
+and prints a table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+warnings.filterwarnings("ignore", category=DeprecationWarning)
+warnings.filterwarnings("ignore", category=FutureWarning)
+
+TOP_KEYS = ("planner", "scenario", "episodes", "seeds", "workers", "max_steps", "checkpoint", "grounder", "env",
+            "planner_options", "llm", "out", "progress")
+
+
+def episode_seeds(seed: int, episode: int) -> tuple[int, int]:
+    """``(env seed, planner seed)`` of one (seed, episode) pair: independent of the planner and the worker."""
+    import numpy as np
+
+    env_seed, planner_seed = np.random.SeedSequence([int(seed), int(episode)]).generate_state(2)
+    return int(env_seed), int(planner_seed)
+
+
+def checkpoint_for(cfg: dict, seed: int) -> str | None:
+    ckpt = cfg.get("checkpoint")
+    return ckpt.replace("{seed}", str(seed)) if isinstance(ckpt, str) else ckpt
+
+
+def validate(cfg: dict) -> None:
+    """Fail before any work, naming the field and the allowed values."""
+    from gapl.config import ConfigError, check_choice, check_int, check_keys
+    from gapl.envs import SCENARIOS, scenario_config
+    from gapl.llm.evaluator import LLMConfig
+    from gapl.planners import NEEDS_CHECKPOINT, NEEDS_GROUNDER, PLANNERS, PlannerOptions
+
+    check_keys("config", cfg, TOP_KEYS)
+    check_choice("planner", cfg["planner"], PLANNERS)
+    check_choice("scenario", cfg["scenario"], SCENARIOS)
+    check_int("episodes", cfg["episodes"], min_value=1, max_value=100_000)
+    seeds = cfg["seeds"]
+    if not isinstance(seeds, list) or not seeds:
+        raise ConfigError(f"seeds={seeds!r} must be a non-empty list of integers, e.g. seeds=[0,1,2]")
+    for s in seeds:
+        check_int("seeds[]", s, min_value=0)
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"seeds={seeds!r} has duplicates")
+    check_int("workers", cfg["workers"], min_value=1, max_value=64)
+    if cfg["max_steps"] is not None:
+        check_int("max_steps", cfg["max_steps"], min_value=1)
+    check_choice("progress", cfg["progress"], (True, False))
+    check_keys("env", cfg["env"], ("vehicles_count", "knobs"))
+    scenario_config(cfg["scenario"], vehicles_count=cfg["env"]["vehicles_count"], **dict(cfg["env"]["knobs"]))
+    PlannerOptions(**cfg["planner_options"])
+    LLMConfig(**cfg["llm"])
+    if cfg["planner"] in NEEDS_CHECKPOINT:
+        if not cfg["checkpoint"]:
+            raise ConfigError(f"planner={cfg['planner']!r} needs checkpoint=<recipes/gapl_ppo.py checkpoint.pt>")
+        for s in seeds:
+            if not os.path.isfile(checkpoint_for(cfg, s)):
+                raise FileNotFoundError(f"checkpoint={checkpoint_for(cfg, s)!r} (seed {s}) does not exist")
+    if cfg["planner"] in NEEDS_GROUNDER and not (cfg["grounder"] and os.path.isfile(cfg["grounder"])):
+        raise FileNotFoundError(f"planner={cfg['planner']!r} needs grounder=<grounder.pt>; {cfg['grounder']!r} "
+                                "does not exist (recipes/gapl_ppo.py or recipes/train_grounder.py make one)")
+
+
+# ------------------------------------------------------------------------------------ worker side
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker() -> None:
+    os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
+    warnings.filterwarnings("ignore")
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def build(cfg: dict, seed: int):
+    """The env and planner of one seed (cached per process: one per checkpoint)."""
+    from gapl.envs import make_gym_env
+    from gapl.llm.evaluator import LLMConfig
+    from gapl.planners import PlannerOptions, make_planner
+
+    ckpt = checkpoint_for(cfg, seed)
+    key = ckpt or ""
+    if key not in _WORKER:
+        e = cfg["env"]
+        env = make_gym_env(cfg["scenario"], vehicles_count=e["vehicles_count"], **dict(e["knobs"]))
+        planner = make_planner(cfg["planner"], scenario=cfg["scenario"], vehicles_count=e["vehicles_count"],
+                               env_knobs=dict(e["knobs"]), options=PlannerOptions(**cfg["planner_options"]),
+                               llm_config=LLMConfig(**cfg["llm"]), grounder=cfg["grounder"], checkpoint=ckpt)
+        _WORKER[key] = (env, planner)
+    return _WORKER[key]
+
+
+def run_episode(cfg: dict, env, planner, seed: int, episode: int):
+    from gapl.metrics import EpisodeTracker, route_reference
+
+    env_seed, planner_seed = episode_seeds(seed, episode)
+    obs, info = env.reset(seed=env_seed)
+    planner.reset(env, planner_seed)
+    tracker = EpisodeTracker(route_reference(env, cfg["scenario"]), info)
+    calls0, prompts0 = planner.llm_counts()
+    limit = cfg["max_steps"] or 10**9
+    truncated = False
+    while True:
+        t0 = time.perf_counter()
+        action = planner.act(env, obs, info)
+        dt = time.perf_counter() - t0
+        obs, reward, terminated, truncated, info = env.step(action)
+        tracker.step(action, reward, info, decision_s=dt)
+        if terminated or truncated:
+            break
+        if len(tracker.rewards) >= limit:
+            truncated = True
+            break
+    calls, prompts = planner.llm_counts()
+    record = tracker.finish(planner=cfg["planner"], scenario=cfg["scenario"], seed=seed, episode=episode,
+                            env_seed=env_seed, truncated=truncated, llm_calls=calls - calls0,
+                            llm_prompts=prompts - prompts0)
+    planner.on_episode_end(record)
+    return record
+
+
+def run_unit(cfg: dict, seed: int, episodes: list[int]) -> list[dict]:
+    """Episodes of one seed, in order, in this process."""
+    env, planner = build(cfg, seed)
+    return [run_episode(cfg, env, planner, seed, ep).to_json() for ep in episodes]
+
+
+# ------------------------------------------------------------------------------------ driver side
+
+SUMMARY_ROWS = (("collision rate", "crashed"), ("ADE [m]", "ade"), ("FDE [m]", "fde"), ("env return", "env_return"),
+                ("shaped return", "shaped_return"), ("energy", "energy"), ("comfort (discomfort)", "comfort"),
+                ("steps", "steps"), ("decision [ms/step]", "decision_ms"), ("LLM calls/step", "llm_calls_per_step"),
+                ("LLM prompts/step", "llm_prompts_per_step"))
+
+
+def format_table(summary: dict) -> str:
+    def cell(v):
+        if v["mean"] is None:
+            return "n/a"
+        return f"{v['mean']:.3f} ± {v['std']:.3f}"
+
+    head = (f"{summary['planner']} on {summary['scenario']}: {summary['n_episodes']} episodes, "
+            f"seeds {summary['seeds']}, LLM backend: {summary['provenance'].get('llm_backend')}")
+    lines = [head, f"| {'metric':<22} | {'over episodes':>20} | {'over seed means':>20} |",
+             f"|{'-' * 24}|{'-' * 22}|{'-' * 22}|"]
+    for label, key in SUMMARY_ROWS:
+        lines.append(f"| {label:<22} | {cell(summary['episodes'][key]):>20} | {cell(summary['across_seeds'][key]):>20} |")
+    return "\n".join(lines)
+
+
+def _write_episodes(path: Path, records: list[dict]) -> None:
+    from gapl.io import atomic_write_bytes
+
+    rows = sorted(records, key=lambda r: (r["seed"], r["episode"]))
+    atomic_write_bytes(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows).encode())
+
+
+def run(cfg: dict) -> dict:
+    from tqdm.auto import tqdm
+
+    from gapl.io import atomic_write_json, package_versions
+    from gapl.metrics import summarize
+    from gapl.planners import PLANNER_CLASSES, PLANNERS
+
+    validate(cfg)
+    out = Path(cfg["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    memory = PLANNER_CLASSES[cfg["planner"]].episodic_memory
+    episodes = list(range(cfg["episodes"]))
+    units = [(s, episodes) for s in cfg["seeds"]] if memory else [(s, [e]) for s in cfg["seeds"] for e in episodes]
+    workers = min(cfg["workers"], len(units))
+    records: list[dict] = []
+    t0 = time.time()
+    bar = tqdm(total=len(cfg["seeds"]) * cfg["episodes"], unit="episode", desc=f"{cfg['planner']} {cfg['scenario']}",
+               disable=not cfg["progress"], dynamic_ncols=True)
+    if workers == 1:
+        _init_worker()
+        for seed, eps in units:
+            records += run_unit(cfg, seed, eps)
+            _write_episodes(out / "episodes.jsonl", records)
+            bar.update(len(eps))
+        provenance = build(cfg, cfg["seeds"][0])[1].describe()
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
+            futures = {pool.submit(run_unit, cfg, seed, eps): (seed, eps) for seed, eps in units}
+            for fut in cf.as_completed(futures):
+                records += fut.result()
+                _write_episodes(out / "episodes.jsonl", records)
+                bar.update(len(futures[fut][1]))
+            provenance = pool.submit(_describe, cfg).result()
+    bar.close()
+    summary = summarize(records)
+    summary["provenance"] = provenance
+    summary["wall_s"] = round(time.time() - t0, 1)
+    summary["workers"] = workers
+    atomic_write_json(out / "summary.json", {**summary, "config": cfg, "versions": package_versions(),
+                                             "planners_available": list(PLANNERS)})
+    return summary
+
+
+def _describe(cfg: dict) -> dict:
+    return build(cfg, cfg["seeds"][0])[1].describe()
+
+
+@hydra.main(version_base=None, config_path="config", config_name="evaluate")
+def main(cfg: DictConfig) -> None:
+    from gapl.config import ConfigError
+
+    values = OmegaConf.to_container(cfg, resolve=True)
+    try:
+        summary = run(values)
+    except (ConfigError, FileNotFoundError, TypeError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    print(format_table(summary))
+    print(f"wrote {Path(values['out']) / 'episodes.jsonl'} and summary.json ({summary['wall_s']} s)")
+
+
+if __name__ == "__main__":
+    main()
