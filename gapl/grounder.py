@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from gapl.actions import N_ACTIONS
-from gapl.config import check_choice, check_int
+from gapl.config import check_choice, check_float, check_int
 from gapl.effects import N_EFFECTS
 
 CRASH = 1
@@ -53,6 +53,7 @@ class GrounderConfig:
         check_int("d_model", self.d_model, min_value=4)
         check_int("n_heads", self.n_heads, min_value=1)
         check_int("n_layers", self.n_layers, min_value=1)
+        check_float("dropout", self.dropout, min_value=0.0, max_value=0.99)
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model={self.d_model} must be divisible by n_heads={self.n_heads}")
 

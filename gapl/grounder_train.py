@@ -3,6 +3,9 @@
 * :func:`split_by_episode`: held-out episodes, never states of one episode on both sides.
 * :func:`train_grounder`: Adam (lr 1e-4, Appendix A), minibatches, early stopping on the
   validation loss, tqdm, an optional TorchRL logger; returns the best model and its history.
+  With ``checkpoint=`` it writes its whole training state atomically after every epoch (model,
+  optimizer, RNG states, epoch, best-so-far, history) and ``resume=True`` continues from it: a
+  killed run loses at most the epoch in flight and ends with the same model as an uninterrupted one.
 * :func:`effect_metrics`: per head MAE and R^2, plus AUROC and Brier score for the crash head.
 * :func:`save_grounder` / :func:`load_grounder`: a checkpoint carries the model config, its
   normalisation (buffers), the scenario, the observation features and data provenance, and a
@@ -12,6 +15,7 @@
 from __future__ import annotations
 
 import copy
+import hashlib
 import io
 import math
 import os
@@ -28,6 +32,7 @@ from gapl.grounder import GrounderConfig, build_grounder, grounder_loss
 from gapl.io import atomic_write_bytes, package_versions
 
 CHECKPOINT_FORMAT = "gapl-grounder-v1"
+TRAIN_STATE_FORMAT = "gapl-grounder-train-state-v1"
 
 
 @dataclass(frozen=True)
@@ -79,6 +84,26 @@ def evaluate_loss(model, obs, effects, batch_size=1024) -> tuple[float, np.ndarr
     return tot / n, per / n
 
 
+def _fingerprint(tensors, model_cfg: GrounderConfig, cfg: TrainConfig) -> str:
+    """SHA-256 of the training inputs and configs: a resume must see exactly the same ones."""
+    h = hashlib.sha256()
+    h.update(repr(sorted(asdict(model_cfg).items())).encode())
+    h.update(repr(sorted(asdict(cfg).items())).encode())
+    for t in tensors:
+        t = t.detach().cpu().contiguous()
+        h.update(f"{tuple(t.shape)}{t.dtype}".encode())
+        h.update(t.numpy().tobytes())
+    return h.hexdigest()
+
+
+def load_train_state(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a training state written by :func:`train_grounder` (``checkpoint=``)."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or state.get("format") != TRAIN_STATE_FORMAT:
+        raise ConfigError(f"{str(path)!r} is not a grounder training state (format {TRAIN_STATE_FORMAT!r} expected)")
+    return state
+
+
 def train_grounder(
     obs_train: torch.Tensor,
     eff_train: torch.Tensor,
@@ -89,8 +114,15 @@ def train_grounder(
     logger: Any = None,
     progress: bool = True,
     desc: str = "grounder",
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
 ):
     """Train on ``(obs_train, eff_train)``; early-stop on ``(obs_val, eff_val)``.
+
+    Args:
+        checkpoint: file for the training state, written atomically after every epoch (None: none).
+        resume: continue from ``checkpoint`` if it exists. It must have been written for the same
+            data and configs (a fingerprint is checked; a mismatch raises ``ConfigError``).
 
     Returns ``(best model, history)``; history has per-epoch train/val loss per effect dimension.
     """
@@ -103,9 +135,25 @@ def train_grounder(
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     g = torch.Generator().manual_seed(cfg.seed)
     history: dict[str, list] = {"epoch": [], "train": [], "val": [], "train_dims": [], "val_dims": []}
-    best, best_state, since = math.inf, copy.deepcopy(model.state_dict()), 0
-    bar = tqdm(range(cfg.max_epochs), desc=desc, disable=not progress, dynamic_ncols=True)
+    best, best_state, since, start, finished = math.inf, copy.deepcopy(model.state_dict()), 0, 0, False
+    fingerprint = _fingerprint((obs_train, eff_train, obs_val, eff_val), model_cfg, cfg) if checkpoint else None
+    if checkpoint is not None and resume and Path(checkpoint).exists():
+        state = load_train_state(checkpoint)
+        if state["fingerprint"] != fingerprint:
+            raise ConfigError(
+                f"resume: the grounder training state {str(checkpoint)!r} was written for other data or another "
+                "model/train config; set resume=false to start over, or use another out")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        g.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        best, best_state, since = state["best"], state["best_state"], state["since"]
+        history, start, finished = state["history"], state["epoch"] + 1, state["finished"]
+    bar = tqdm(range(start, cfg.max_epochs), desc=desc, disable=not progress or finished, dynamic_ncols=True,
+               initial=start, total=cfg.max_epochs)
     for epoch in bar:
+        if finished:
+            break
         model.train()
         tot, per, n = 0.0, np.zeros(4), 0
         for b in _batches(obs_train.shape[0], cfg.batch_size, g):
@@ -122,17 +170,25 @@ def train_grounder(
         history["val"].append(val)
         history["train_dims"].append((per / n).tolist())
         history["val_dims"].append(val_dims.tolist())
+        if val < best - 1e-5:
+            best, best_state, since = val, copy.deepcopy(model.state_dict()), 0
+        else:
+            since += 1
+        finished = since >= cfg.patience or epoch + 1 >= cfg.max_epochs
+        if checkpoint is not None:  # saved before logging: every logged epoch is in the checkpoint
+            buf = io.BytesIO()
+            torch.save({"format": TRAIN_STATE_FORMAT, "fingerprint": fingerprint, "epoch": epoch,
+                        "model": model.state_dict(), "optimizer": opt.state_dict(), "generator": g.get_state(),
+                        "torch_rng": torch.get_rng_state(), "best": best, "best_state": best_state, "since": since,
+                        "history": history, "finished": finished}, buf)
+            atomic_write_bytes(checkpoint, buf.getvalue())
         if logger is not None:
             logger.log_scalar("train_loss", tot / n, step=epoch)
             logger.log_scalar("val_loss", val, step=epoch)
             for name, v in zip(EFFECT_NAMES, val_dims):
                 logger.log_scalar(f"val_loss_{name}", float(v), step=epoch)
-        if val < best - 1e-5:
-            best, best_state, since = val, copy.deepcopy(model.state_dict()), 0
-        else:
-            since += 1
         bar.set_postfix(train=f"{tot / n:.3f}", val=f"{val:.3f}", best=f"{best:.3f}")
-        if since >= cfg.patience:
+        if finished:
             break
     bar.close()
     model.load_state_dict(best_state)

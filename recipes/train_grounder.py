@@ -4,10 +4,15 @@ Loads a warm-up dataset, splits it by episode, trains with Adam + early stopping
 ``out``: ``grounder.pt`` (checkpoint with config, normalisation and data provenance),
 ``metrics.json`` (held-out MAE / R^2 / AUROC / Brier per head), ``curves.png`` (train and
 validation loss of the four effect dimensions) and TorchRL CSV logs.
+
+The whole training state is written atomically to ``out/train_state.pt`` after every epoch; after
+a kill, rerun with ``resume=true`` to continue from the last finished epoch (the result is the
+same model an uninterrupted run gives). The config is validated before any data is read.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import warnings
@@ -18,34 +23,71 @@ from omegaconf import DictConfig, OmegaConf
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
+TOP_LEVEL_KEYS = ("data", "scenario", "out", "limit_samples", "model", "train", "progress", "resume")
+DATA_SHAPE_FIELDS = ("n_vehicles", "n_features")  # taken from the dataset, not from the config
+
+
+def validate(cfg: dict):
+    """Check the whole recipe config; returns ``(TrainConfig, model kwargs)``. Raises ``ConfigError``
+    naming the field and the allowed values."""
+    from gapl.config import ConfigError, check_choice, check_int, check_keys
+    from gapl.envs import SCENARIOS
+    from gapl.grounder import GrounderConfig
+    from gapl.grounder_train import TrainConfig
+
+    check_keys("grounder config", cfg, TOP_LEVEL_KEYS)
+    check_choice("scenario", cfg.get("scenario"), SCENARIOS)
+    for key in ("data", "out"):
+        if not isinstance(cfg.get(key), str) or not cfg[key]:
+            raise ConfigError(f"{key}={cfg.get(key)!r} must be a non-empty path")
+    if cfg.get("limit_samples") is not None:
+        check_int("limit_samples", cfg["limit_samples"], min_value=1)
+    check_choice("progress", cfg.get("progress", True), (True, False))
+    check_choice("resume", cfg.get("resume", False), (True, False))
+    sections = {"model": [f.name for f in dataclasses.fields(GrounderConfig) if f.name not in DATA_SHAPE_FIELDS],
+                "train": [f.name for f in dataclasses.fields(TrainConfig)]}
+    for section, allowed in sections.items():
+        if not isinstance(cfg.get(section), dict):
+            raise ConfigError(f"{section}={cfg.get(section)!r} must be a mapping with keys {sorted(allowed)}")
+        check_keys(section, cfg[section], allowed)
+    try:
+        tcfg = TrainConfig(**cfg["train"])
+    except (ConfigError, ValueError) as err:
+        raise ConfigError(f"train.{err}") from None
+    try:
+        GrounderConfig(**cfg["model"])  # shape fields get their defaults here; the dataset sets them later
+    except (ConfigError, ValueError) as err:
+        raise ConfigError(f"model.{err}") from None
+    return tcfg, dict(cfg["model"])
+
 
 def run(cfg: dict) -> dict:
-    import torch
+    tcfg, model_kwargs = validate(cfg)  # before any data is read
+
     from torchrl.record.loggers import CSVLogger
 
     from gapl.envs import FEATURES
     from gapl.grounder import GrounderConfig
-    from gapl.grounder_train import (
-        TrainConfig, effect_metrics, plot_training_curves, predict, save_grounder, split_by_episode, train_grounder,
-    )
+    from gapl.grounder_train import effect_metrics, plot_training_curves, predict, save_grounder, split_by_episode, \
+        train_grounder
     from gapl.io import atomic_write_json
     from gapl.warmup import load_warmup
 
     data, meta = load_warmup(cfg["data"])
     if meta["config"]["scenario"] != cfg["scenario"]:
         raise ValueError(f"scenario={cfg['scenario']!r} but the dataset at {cfg['data']!r} is {meta['config']['scenario']!r}")
-    tcfg = TrainConfig(**cfg["train"])
     data = data.to_tensordict()  # into memory: the warm-up set is small
     obs, eff = data["observation"], data["effects"]
     tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
     if cfg.get("limit_samples") is not None:
         tr = tr[: max(1, int(cfg["limit_samples"]) // 5)]
-    mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2], **cfg["model"])
+    mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2], **model_kwargs)
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
     logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
     model, history = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, logger=logger,
-                                    progress=cfg.get("progress", True), desc=f"grounder {cfg['scenario']}")
+                                    progress=cfg.get("progress", True), desc=f"grounder {cfg['scenario']}",
+                                    checkpoint=out / "train_state.pt", resume=cfg.get("resume", False))
     metrics = effect_metrics(predict(model, obs[va]).numpy(), eff[va].numpy())
     provenance = {
         "scenario": cfg["scenario"],

@@ -8,6 +8,7 @@ command.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import warnings
@@ -20,12 +21,14 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 @hydra.main(version_base=None, config_path="config", config_name="warmup")
 def main(cfg: DictConfig) -> None:
-    from gapl.config import ConfigError
+    from gapl.config import ConfigError, check_choice, check_keys
     from gapl.warmup import WarmupConfig, generate_warmup, load_warmup
 
     values = OmegaConf.to_container(cfg, resolve=True)
     progress = values.pop("progress", True)
     try:
+        check_keys("warm-up config", values, [f.name for f in dataclasses.fields(WarmupConfig)])
+        check_choice("progress", progress, (True, False))
         wcfg = WarmupConfig(**values)
     except (ConfigError, TypeError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -18,6 +18,7 @@ train:
   val_fraction: 0.2                  # held-out fraction of episodes
   seed: 0
 progress: true
+resume: false                        # continue from out/train_state.pt (written after every epoch)
 
 hydra:
   run:
