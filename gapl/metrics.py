@@ -114,27 +114,31 @@ class RouteReference:
     """The target trajectory of one episode: a lane chain, a start coordinate, a speed and a step.
 
     Built once at reset by :func:`route_reference`; the road network of highway-env is static, so
-    keeping the lane objects is the same as keeping a copy.
+    keeping the lane objects is the same as keeping a copy. Lane ``i`` is used from its
+    longitudinal coordinate ``starts[i]`` to its end: ``starts[0] = 0``, and a later lane starts at
+    the projection of the previous lane's end onto it (where highway-env's vehicles pick it up).
     """
 
     lanes: list[Any]  # highway-env AbstractLane objects, in driving order
     lane_indices: list[tuple]
+    starts: list[float]  # [m] first used longitudinal coordinate on each lane
     s0: float  # [m] ego's initial longitudinal coordinate on lanes[0]
     speed: float  # [m/s] v*
     dt: float  # [s] one decision step
 
     def point(self, s: float) -> np.ndarray:
-        """Centreline point at arc length ``s`` from the start of ``lanes[0]``."""
-        for lane in self.lanes[:-1]:
-            if s <= lane.length:
-                return np.asarray(lane.position(s, 0.0), dtype=np.float64)
-            s -= lane.length
-        last = self.lanes[-1]
-        if s <= last.length:
-            return np.asarray(last.position(s, 0.0), dtype=np.float64)
+        """Centreline point at arc length ``s`` along the chain (``s = s0`` is the ego's start)."""
+        for lane, start in zip(self.lanes[:-1], self.starts[:-1]):
+            span = max(lane.length - start, 0.0)
+            if s <= span:
+                return np.asarray(lane.position(start + s, 0.0), dtype=np.float64)
+            s -= span
+        last, start = self.lanes[-1], self.starts[-1]
+        if start + s <= last.length:
+            return np.asarray(last.position(start + s, 0.0), dtype=np.float64)
         end = np.asarray(last.position(last.length, 0.0), dtype=np.float64)
         h = float(last.heading_at(last.length))
-        return end + (s - last.length) * np.array([math.cos(h), math.sin(h)])
+        return end + (start + s - last.length) * np.array([math.cos(h), math.sin(h)])
 
     def positions(self, n_steps: int) -> np.ndarray:
         """Target points ``0..n_steps`` as ``[n_steps + 1, 2]``; row ``k`` is at ``s0 + k * speed * dt``."""
@@ -165,7 +169,15 @@ def route_reference(env: Any, scenario: str | None = None, speed: float | None =
     index = tuple(ego.lane_index)
     lane = network.get_lane(index)
     s0 = float(lane.local_coordinates(ego.position)[0])
-    indices, lanes = [index], [lane]
+    indices, lanes, starts = [index], [lane], [0.0]
+
+    def add(next_index):
+        end = lanes[-1].position(lanes[-1].length, 0.0)
+        nxt = network.get_lane(next_index)
+        indices.append(next_index)
+        lanes.append(nxt)
+        starts.append(float(nxt.local_coordinates(end)[0]))
+
     if ego.route:  # follow the planned route, resolving unspecified lane ids like highway-env does
         route = [tuple(r) for r in ego.route]
         while route and route[0][:2] != index[:2]:
@@ -176,8 +188,7 @@ def route_reference(env: Any, scenario: str | None = None, speed: float | None =
                 break
             end = lanes[-1].position(lanes[-1].length, 0.0)
             _id, _ = network.next_lane_given_next_road(*prev, _to, _id, end)
-            indices.append((_from, _to, _id))
-            lanes.append(network.get_lane(indices[-1]))
+            add((_from, _to, _id))
     else:  # no route: the road ahead, same lane where the next road has as many lanes, else nearest lane
         rng = np.random.RandomState(0)  # unused by next_lane without a route; fixed for safety
         while len(indices) < _MAX_LANES:
@@ -186,9 +197,8 @@ def route_reference(env: Any, scenario: str | None = None, speed: float | None =
             nxt = tuple(network.next_lane(prev, route=None, position=end, np_random=rng))
             if nxt == prev or nxt in indices:
                 break
-            indices.append(nxt)
-            lanes.append(network.get_lane(nxt))
-    return RouteReference(lanes=lanes, lane_indices=indices, s0=s0, speed=v_star, dt=dt)
+            add(nxt)
+    return RouteReference(lanes=lanes, lane_indices=indices, starts=starts, s0=s0, speed=v_star, dt=dt)
 
 
 # ------------------------------------------------------------------------------ episode records

@@ -206,9 +206,11 @@ class IDMMobilPlanner(Planner):
     * lateral: MOBIL (``IDMVehicle.mobil``) is asked about each reachable side lane, as
       ``IDMVehicle.change_lane_policy`` does (every decision: the policy period of 1 s equals its
       ``LANE_CHANGE_DELAY``); no new lane change while one is in progress;
-    * longitudinal: the IDM acceleration ``a`` (in the target lane too while changing lanes) gives
-      a desired speed ``v + a dt``; the meta-action whose resulting target speed is closest to it
-      (IDLE, then SLOWER, then FASTER on ties).
+    * longitudinal: the sign of the IDM acceleration ``a`` (the minimum over the current and the
+      target lane while changing lanes) with a dead band of ``ACC_DEADBAND`` = 0.5 m/s^2:
+      FASTER (next target speed) if ``a > 0.5`` and a higher target speed exists, SLOWER if
+      ``a < -0.5``, else IDLE. (Mapping ``v + a dt`` to the nearest target speed never accelerates:
+      target speeds are 5 m/s apart and IDM's free-road acceleration at 25 m/s is ~1.5 m/s^2.)
 
     One meta-action per step: SLOWER when IDM wants to brake, else MOBIL's lane change, else the
     longitudinal choice. The ego itself stays highway-env's ``MDPVehicle``, so the low-level
@@ -216,6 +218,7 @@ class IDMMobilPlanner(Planner):
     """
 
     name = "idm_mobil"
+    ACC_DEADBAND = 0.5  # [m/s^2]
 
     def act(self, env, obs, info):
         from highway_env.vehicle.behavior import IDMVehicle
@@ -247,15 +250,12 @@ class IDMMobilPlanner(Planner):
         finally:
             road.vehicles[slot] = ego
         acc = float(np.clip(acc, -idm.ACC_MAX, idm.ACC_MAX))
-        desired = ego.speed + acc / float(core.config["policy_frequency"])
-        speeds = ego.target_speeds
-        here = int(ego.speed_to_index(ego.speed))
-        outcome = {  # the target speed each longitudinal meta-action leads to (MDPVehicle.act)
-            "IDLE": float(ego.target_speed),
-            "SLOWER": float(speeds[max(here - 1, 0)]),
-            "FASTER": float(speeds[min(here + 1, len(speeds) - 1)]),
-        }
-        longitudinal = min(outcome, key=lambda k: abs(outcome[k] - desired))
+        if acc < -self.ACC_DEADBAND:
+            longitudinal = "SLOWER"
+        elif acc > self.ACC_DEADBAND and float(ego.target_speed) < float(np.max(ego.target_speeds)):
+            longitudinal = "FASTER"
+        else:
+            longitudinal = "IDLE"
         if longitudinal != "SLOWER" and lane_change is not None:
             return ACTION_INDEX["LANE_LEFT"] if lane_change[2] < ego.lane_index[2] else ACTION_INDEX["LANE_RIGHT"]
         return ACTION_INDEX[longitudinal]
@@ -308,7 +308,8 @@ def load_policy_checkpoint(path: str | os.PathLike) -> tuple[Any, dict[str, Any]
     else:
         prefix = "actor_network_params."
         weights = {k[len(prefix):]: v for k, v in state["loss"].items() if k.startswith(prefix)}
-    actor.load_state_dict(weights, strict=True)
+    expected = actor.state_dict().keys()  # the loss also holds non-persistent buffers (frame/kind indices)
+    actor.load_state_dict({k: v for k, v in weights.items() if k in expected}, strict=True)
     actor.eval()
     logits = actor.module[0]  # TensorDictModule(observation_stack -> logits)
     logits.requires_grad_(False)
