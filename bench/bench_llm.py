@@ -1,10 +1,11 @@
-"""LLM stage cost: calls per decision step, cache hit rate and the quantization's estimate error.
+"""LLM stage cost: calls per decision step, cache hit rate and the state abstractions' estimate error.
 
     python bench/bench_llm.py [--steps 600] [--scenarios highway merge roundabout intersection]
+                              [--renderings exact bins sectors]
 
 For each scenario a random policy drives ``--steps`` decision steps through ``LLMEffectTransform``
-with a fresh cache, once with the exact rendering and once with the quantized one
-(``llm.quantize=true``); the exact answers at the same states give the quantization's error
+with a fresh cache, once per rendering: exact, ``bins`` (``llm.quantize=bins``) and ``sectors``
+(``llm.quantize=sectors``); the exact answers at the same states give each abstraction's error
 (mean absolute difference per effect dimension, and how often the best action by LLM reward
 changes). Backend: the offline rule-based estimator ``gapl-rules/v1`` (not a language model).
 """
@@ -19,7 +20,7 @@ import warnings
 warnings.filterwarnings("ignore")
 
 
-def run(scenario: str, steps: int, quantize: bool, seed: int = 0):
+def run(scenario: str, steps: int, quantize, seed: int = 0):
     import numpy as np
     import torch
     from torchrl.envs import TransformedEnv
@@ -62,23 +63,21 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenarios", nargs="+", default=["highway", "merge", "roundabout", "intersection"])
     p.add_argument("--steps", type=int, default=600)
+    p.add_argument("--renderings", nargs="+", default=["exact", "bins", "sectors"], choices=["exact", "bins", "sectors"])
     a = p.parse_args()
     rows = []
     for s in a.scenarios:
-        exact, _, _, _ = run(s, a.steps, False)
-        quant, err, flips, _ = run(s, a.steps, True)
-        rows.append((s, exact, quant, err, flips))
+        for r in a.renderings:
+            c, err, flips, _ = run(s, a.steps, False if r == "exact" else r)
+            rows.append((s, r, c, err, flips))
         print(f"done {s}", flush=True)
     print(f"\nbackend gapl-rules/v1 (rule-based, not a language model); {a.steps} random-policy steps per run\n")
     print("| scenario | rendering | calls/step | cache hit rate | ms/call | MAE reward | MAE crash | MAE energy | "
           "MAE comfort | best action changed |\n|---|---|---|---|---|---|---|---|---|---|")
-    for s, e, q, err, flips in rows:
-        print(f"| {s} | exact | {e['calls_per_step']:.3f} | {e['cache_hit_rate']:.3f} | "
-              f"{1e3 * e['mean_call_latency_s']:.1f} | - | - | - | - | - |")
-        print(f"| {s} | quantized | {q['calls_per_step']:.3f} | {q['cache_hit_rate']:.3f} | "
-              f"{1e3 * q['mean_call_latency_s']:.1f} | {err[0]:.3f} | {err[1]:.3f} | {err[2]:.3f} | {err[3]:.3f} | "
-              f"{100 * flips:.1f} % |")
-
+    for s, r, c, err, flips in rows:
+        errs = " | ".join(f"{x:.3f}" for x in err) if err is not None else "- | - | - | -"
+        print(f"| {s} | {r} | {c['calls_per_step']:.3f} | {c['cache_hit_rate']:.3f} | "
+              f"{1e3 * c['mean_call_latency_s']:.1f} | {errs} | {'-' if flips is None else f'{100 * flips:.1f} %'} |")
 
 if __name__ == "__main__":
     main()

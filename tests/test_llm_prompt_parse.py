@@ -70,6 +70,54 @@ def test_quantized_rendering_merges_nearby_states():
     assert far["vehicles"] == []  # beyond 50 m is dropped
 
 
+def test_sector_abstraction_known_state():
+    # leader 20.6 m ahead closing at 4.4 m/s; a slower leader behind it in the same lane; a follower in the
+    # left lane 9 m back, opening; a vehicle two lanes to the right
+    obs = highway_obs([(100, 4, 24.3, 0), (20.6, 0.3, -4.4, 0), (35, 0, -8, 0), (-9, -4, -1, 0), (10, 8, 0, 0)])
+    d = render_online_data(obs, dict(SCENE, speed=24.3), META, 10, quantize="sectors")
+    assert d["ego"] == {"lane": 1, "lanes_on_road": 3, "speed": 25.0, "heading_deg": 0.0}  # 2.5 m/s bins, no x
+    # gap 15.6 m -> class [15, 40) m rendered at 27.5 m (dx 32.5); closing 4.4 >= 3 m/s -> 5 m/s; TTC 27.5 / 5
+    # follower: gap 4 m -> class [0, 15) at 7.5 m (dx -12.5); opening -> 0 m/s
+    assert d["vehicles"] == [{"dx": -12.5, "dy": -4.0, "dvx": 0.0, "dvy": 0.0, "lane_offset": -1},
+                             {"dx": 32.5, "dy": 0.0, "dvx": -5.0, "dvy": 0.0, "lane_offset": 0, "ttc_s": 6.0}]
+    # a nearby state in the same classes renders to the same prompt (a cache hit)
+    near = render_online_data(highway_obs([(250, 4.3, 23.9, 0), (25, -0.4, -3.2, 0), (-12, -3.5, 0.5, 0)]),
+                              dict(SCENE, speed=23.9, ego_position=np.array([250.0, 4.3])), META, 10, quantize="sectors")
+    assert build_prompt(near, 10) == build_prompt(d, 10)
+    # and a leader that stopped closing does not
+    other = render_online_data(highway_obs([(100, 4, 24.3, 0), (20.6, 0.3, -1.0, 0)]), dict(SCENE, speed=24.3), META,
+                               10, quantize="sectors")
+    assert other["vehicles"] == [{"dx": 32.5, "dy": 0.0, "dvx": 0.0, "dvy": 0.0, "lane_offset": 0}]
+
+
+def test_sector_abstraction_curved_road_keeps_crossing_traffic():
+    meta = scenario_metadata("intersection")
+    r = meta["features_range"]
+    obs = np.zeros((5, len(FEATURES)), dtype=np.float32)
+    # ego heading north (-y) at 8 m/s; a car 12 m to its right (+x) driving west (-x) at 9 m/s: crossing
+    obs[0] = [1, norm(2, *r["x"]), norm(40, *r["y"]), norm(0, *r["vx"]), norm(-8, *r["vy"])]
+    obs[1] = [1, norm(14, *r["x"]), norm(40, *r["y"]), norm(-9, *r["vx"]), norm(0, *r["vy"])]
+    scene = dict(SCENE, ego_position=np.array([2.0, 40.0]), ego_heading=-math.pi / 2, speed=8.0, ego_lane=0,
+                 lanes_count=1, can_lane_left=False, can_lane_right=False)
+    d = render_online_data(obs, scene, meta, 8, quantize="sectors")
+    assert d["ego"]["heading_deg"] == -90.0 and d["ego"]["x"] == 0.0 and d["ego"]["y"] == 50.0
+    (v,) = d["vehicles"]
+    # right of a north-heading ego is +x: distance 12 m -> class [0, 15) at 7.5 m; it closes (9 m/s radial
+    # towards the ego, minus the ego's own 0 m/s along that line) -> 5 m/s; relative tangential speed -8 m/s
+    # (the ego moves north past it) -> crossing at 5 m/s
+    assert (v["dx"], v["dy"]) == (7.5, 0.0) and v["dvx"] == -5.0 and abs(v["dvy"]) == 5.0
+
+
+def test_unknown_quantize_rejected():
+    from gapl.config import ConfigError
+    from gapl.llm.evaluator import LLMConfig
+
+    with pytest.raises(ValueError, match="quantize='lanes'"):
+        render_online_data(highway_obs([(100, 4, 25, 0)]), SCENE, META, 10, quantize="lanes")
+    with pytest.raises(ConfigError, match=r"quantize='lanes'.*'bins', 'sectors'"):
+        LLMConfig(quantize="lanes")
+
+
 def test_prompt_has_appendix_b_structure_and_round_trips():
     d = render_online_data(highway_obs([(100, 4, 25, 0), (20, 0, -5, 0)]), SCENE, META, 10)
     p = build_prompt(d, 10)

@@ -4,9 +4,16 @@
 ``gapl.envs`` info keys) and the scenario metadata (:func:`gapl.envs.scenario_metadata`). It
 returns a compact JSON-able dict (ego, nearby vehicles, road structure, horizon) and
 :func:`summarize` a short text summary. :func:`build_prompt` fills the Appendix B template with
-both. With ``quantize=True`` positions, speeds and angles are rounded to coarse bins, distant
-vehicles are dropped and, on the homogeneous highway, the ego's absolute position is left out: nearby states then share a prompt, which raises the cache hit rate (the cost in
-estimate error is measured in ``docs/llm.md``).
+both. Two optional state abstractions make nearby states share a prompt, which raises the
+response cache's hit rate (their cost in estimate error is measured in ``docs/llm.md``):
+
+* ``quantize="bins"`` (or ``True``): positions, speeds and angles rounded to coarse bins, distant
+  vehicles dropped, and on the homogeneous highway the ego's absolute position left out.
+* ``quantize="sectors"``: only the nearest vehicle in each sector around the ego is kept (straight
+  roads: ahead / behind in the ego lane and the two adjacent lanes; curved roads: the four
+  90-degree sectors around the ego heading), each reduced to a gap class and a closing-speed class and
+  rendered at the class's representative values (:class:`SectorAbstraction`), so the prompt keeps
+  the same JSON schema and any backend reads it unchanged.
 """
 
 from __future__ import annotations
@@ -50,6 +57,19 @@ class Quantization:
     max_vehicles: int = 4
 
 
+@dataclass(frozen=True)
+class SectorAbstraction:
+    """Classes of the sector abstraction (used when ``quantize="sectors"``); representatives are class centres."""
+
+    gap_edges: tuple[float, ...] = (0.0, 15.0, 40.0)  # [m] bumper gap (straight) / distance (curved); farther: dropped
+    closing_edges: tuple[float, ...] = (3.0,)  # [m/s] closing speed: < 3 steady or opening, >= 3 closing
+    closing_reps: tuple[float, ...] = (0.0, 5.0)  # [m/s] representative closing speed per class
+    crossing_speed: float = 2.0  # [m/s] curved roads: |tangential speed| above this is "crossing", rendered as 5 m/s
+    speed: float = 2.5  # [m/s] ego speed bin
+    heading: float = 45.0  # [deg] ego heading bin on curved roads (straight roads: 30)
+    ego_position: float = 50.0  # [m] ego position bin (merge x; curved roads x, y); dropped on the highway
+
+
 def _q(value: float, step: float | None) -> float:
     if step is None:
         return round(float(value), 2)
@@ -59,6 +79,88 @@ def _q(value: float, step: float | None) -> float:
 def _denorm(v: np.ndarray, rng: list[float]) -> np.ndarray:
     lo, hi = rng
     return lo + (np.asarray(v, dtype=np.float64) + 1.0) * 0.5 * (hi - lo)
+
+
+def _add_derived(v: dict, dx: float, dy: float, dvx: float, dvy: float, lateral: bool, horizon_s: float,
+                 q: Quantization | None) -> None:
+    """Per-vehicle derived fields: lane offset and time to collision (straight roads), or the closest
+    approach at constant relative velocity (curved roads)."""
+    if lateral:
+        v["lane_offset"] = int(round(dy / LANE_WIDTH))  # -1 = one lane to the left
+        closing = -dvx if dx > 0 else dvx  # time to collision with a leader / follower in the ego lane
+        gap = abs(dx) - VEHICLE_LENGTH
+        if abs(dy) < LANE_WIDTH / 2 and closing > 0.1 and gap > 0:
+            v["ttc_s"] = _q(gap / closing, 1.0 if q else None)
+    else:
+        u2 = dvx**2 + dvy**2
+        t = -(dx * dvx + dy * dvy) / u2 if u2 > 1e-6 else -1.0
+        if 0 < t <= horizon_s:
+            v["closest_in_s"] = _q(t, 1.0 if q else None)
+            v["closest_m"] = _q(math.hypot(dx + dvx * t, dy + dvy * t), q.position if q else None)
+
+
+def _class(value: float, edges: tuple[float, ...]) -> int:
+    """Index of the interval of ``edges`` holding ``value`` (``len(edges)`` above the last edge)."""
+    return sum(value >= e for e in edges)
+
+
+def _sectors(data: dict[str, Any], metadata: dict[str, Any], horizon: int, a: SectorAbstraction) -> dict[str, Any]:
+    """The sector abstraction of an exact rendering (see the module docstring)."""
+    lateral = metadata["scenario"] in ("highway", "merge")
+    ego = dict(data["ego"])
+    ego["speed"] = _q(ego["speed"], a.speed)
+    ego["heading_deg"] = _q(ego["heading_deg"], 30.0 if lateral else a.heading)
+    if metadata["scenario"] == "highway":
+        ego.pop("x", None), ego.pop("y", None)
+    else:
+        for k in ("x", "y") if not lateral else ("x",):
+            ego[k] = _q(ego[k], a.ego_position)
+        if lateral:
+            ego.pop("y", None)  # the lane says it
+    keep: dict[Any, tuple[float, dict]] = {}
+    h = math.radians(ego["heading_deg"])
+    for v in data["vehicles"]:
+        if lateral:
+            off = int(round(v["dy"] / LANE_WIDTH))
+            if abs(off) > 1:
+                continue
+            side = 1 if v["dx"] >= 0 else -1
+            gap = max(abs(v["dx"]) - VEHICLE_LENGTH, 0.0)
+            closing = -side * v["dvx"]
+            sector, dist = (off, side), gap
+        else:  # bearing relative to the (binned) ego heading: 0 front, 1 at +90 deg (the ego's right in
+            # highway-env's y-down frame), 2 back, 3 at -90 deg
+            bearing = math.atan2(v["dy"], v["dx"]) - h
+            sector = int(((bearing + math.pi / 4) % (2 * math.pi)) // (math.pi / 2))
+            dist = math.hypot(v["dx"], v["dy"])
+            p = (v["dx"] / max(dist, 1e-6), v["dy"] / max(dist, 1e-6))
+            closing = -(p[0] * v["dvx"] + p[1] * v["dvy"])
+            crossing = p[0] * v["dvy"] - p[1] * v["dvx"]
+        if dist >= a.gap_edges[-1] or (sector in keep and keep[sector][0] <= dist):
+            continue
+        gi = _class(dist, a.gap_edges) - 1
+        gap_rep = 0.5 * (a.gap_edges[gi] + a.gap_edges[gi + 1])
+        c_rep = a.closing_reps[_class(closing, a.closing_edges)]
+        if lateral:
+            off, side = sector
+            cls = {"dx": side * (gap_rep + VEHICLE_LENGTH), "dy": off * LANE_WIDTH, "dvx": -side * c_rep, "dvy": 0.0}
+        else:
+            ang = h + sector * math.pi / 2
+            px, py = math.cos(ang), math.sin(ang)
+            t_rep = 0.0 if abs(crossing) < a.crossing_speed else math.copysign(5.0, crossing)
+            cls = {"dx": gap_rep * px, "dy": gap_rep * py, "dvx": -c_rep * px - t_rep * py, "dvy": -c_rep * py + t_rep * px}
+        keep[sector] = (dist, {k: round(x, 2) + 0.0 for k, x in cls.items()})
+    vehicles = []
+    for sector in sorted(keep):
+        v = keep[sector][1]
+        _add_derived(v, v["dx"], v["dy"], v["dvx"], v["dvy"], lateral, horizon / metadata["policy_frequency"],
+                     Quantization())
+        vehicles.append(v)
+    return {**data, "ego": ego, "vehicles": vehicles}
+
+
+QUANTIZE_CHOICES = (False, True, "bins", "sectors")
+"""``quantize`` values: exact, bins (``True`` is the same), sectors."""
 
 
 def render_online_data(
@@ -76,9 +178,18 @@ def render_online_data(
             ``lanes_count``, ``can_lane_left``, ``can_lane_right`` (the env's info keys).
         metadata: :func:`gapl.envs.scenario_metadata`.
         horizon: rollout horizon L [decision steps].
-        quantize: ``True`` (default bins) or a :class:`Quantization` for the coarse rendering.
+        quantize: ``False`` (exact), ``True`` / ``"bins"`` (default :class:`Quantization`), a
+            :class:`Quantization`, ``"sectors"`` (default :class:`SectorAbstraction`) or a
+            :class:`SectorAbstraction`.
     """
-    q = Quantization() if quantize is True else (quantize or None)
+    if quantize == "sectors" or isinstance(quantize, SectorAbstraction):
+        a = quantize if isinstance(quantize, SectorAbstraction) else SectorAbstraction()
+        return _sectors(render_online_data(observation, scene, metadata, horizon), metadata, horizon, a)
+    if quantize is True or quantize == "bins":
+        quantize = Quantization()
+    elif not (quantize is False or quantize is None or isinstance(quantize, Quantization)):
+        raise ValueError(f"quantize={quantize!r}; allowed: {QUANTIZE_CHOICES} or a Quantization / SectorAbstraction")
+    q = quantize or None
     obs = np.asarray(observation, dtype=np.float64)
     rng = metadata["features_range"]
     xs, ys = _denorm(obs[:, 1], rng["x"]), _denorm(obs[:, 2], rng["y"])
@@ -107,19 +218,7 @@ def render_online_data(
             "dvx": _q(dvx[i], q.speed if q else None),
             "dvy": _q(dvy[i], q.speed if q else None),
         }
-        if lateral:
-            v["lane_offset"] = int(round(dy[i] / LANE_WIDTH))  # -1 = one lane to the left
-        if lateral:  # time to collision with a leader / follower in the ego lane
-            closing = -dvx[i] if dx[i] > 0 else dvx[i]
-            gap = abs(dx[i]) - VEHICLE_LENGTH
-            if abs(dy[i]) < LANE_WIDTH / 2 and closing > 0.1 and gap > 0:
-                v["ttc_s"] = _q(gap / closing, 1.0 if q else None)
-        else:  # curved roads: closest approach at constant relative velocity, if approaching
-            u2 = dvx[i] ** 2 + dvy[i] ** 2
-            t = -(dx[i] * dvx[i] + dy[i] * dvy[i]) / u2 if u2 > 1e-6 else -1.0
-            if 0 < t <= horizon / metadata["policy_frequency"]:
-                v["closest_in_s"] = _q(t, 1.0 if q else None)
-                v["closest_m"] = _q(math.hypot(dx[i] + dvx[i] * t, dy[i] + dvy[i] * t), q.position if q else None)
+        _add_derived(v, dx[i], dy[i], dvx[i], dvy[i], lateral, horizon / metadata["policy_frequency"], q)
         vehicles.append((dist, v))
     vehicles.sort(key=lambda t: t[0])
     if q:
@@ -218,4 +317,4 @@ def extract_online_data(prompt: str) -> dict[str, Any]:
     return json.loads(prompt[start:end])
 
 
-__all__ = ["ACTION_NAMES", "Quantization", "build_prompt", "extract_online_data", "render_online_data", "summarize"]
+__all__ = ["ACTION_NAMES", "QUANTIZE_CHOICES", "Quantization", "SectorAbstraction", "build_prompt", "extract_online_data", "render_online_data", "summarize"]
