@@ -334,3 +334,43 @@ def summarize(records: Sequence[EpisodeRecord | dict[str, Any]]) -> dict[str, An
         "across_seeds": across,
         "collision_free": {m: mean_std(r[m] for r in free) for m in ("ade", "fde", "env_return", "shaped_return")},
     }
+
+
+def plot_trajectories(records: Sequence[EpisodeRecord | dict[str, Any]], path: str, title: str = "") -> None:
+    """One panel per record: the target trajectory (route centreline at ``v*``) and the executed one,
+    with matching steps joined, so each grey segment is one displacement of the ADE."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from gapl.io import atomic_write_bytes
+
+    rows = [r.to_json() if isinstance(r, EpisodeRecord) else dict(r) for r in records]
+    fig, axes = plt.subplots(1, len(rows), figsize=(4.2 * len(rows), 4.2), squeeze=False)
+    for ax, r in zip(axes[0], rows):
+        traj, tgt = np.asarray(r["trajectory"]), np.asarray(r["target"])
+        for p, q in zip(traj[1:], tgt[1:]):
+            ax.plot([p[0], q[0]], [p[1], q[1]], color="0.7", lw=0.8, zorder=1)
+        ax.plot(tgt[:, 0], tgt[:, 1], "o-", color="k", ms=3, lw=1.2, label="target", zorder=2)
+        ax.plot(traj[:, 0], traj[:, 1], "o-", color="tab:red", ms=3, lw=1.2, label=f"executed ({r['planner']})",
+                zorder=3)
+        ax.plot(*traj[0], "s", color="tab:blue", ms=6, label="start", zorder=4)
+        end = "collision" if r["crashed"] else "end"
+        ax.set_title(f"{r['scenario']}: ADE {r['ade']:.1f} m, FDE {r['fde']:.1f} m\n{r['steps']} steps, {end}",
+                     fontsize=9)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.invert_yaxis()  # highway-env draws y downwards
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
