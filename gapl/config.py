@@ -39,10 +39,10 @@ def check_choice(field: str, value: Any, allowed: Iterable[Any]) -> Any:
 
 
 def check_int(field: str, value: Any, *, min_value: int | None = None, max_value: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"{field}={value!r} must be an integer")
     lo = "-inf" if min_value is None else min_value
     hi = "inf" if max_value is None else max_value
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"{field}={value!r} must be an integer; allowed values: integers in [{lo}, {hi}]")
     if (min_value is not None and value < min_value) or (max_value is not None and value > max_value):
         raise ConfigError(f"{field}={value!r} is out of range; allowed values: integers in [{lo}, {hi}]")
     return value
@@ -52,15 +52,15 @@ def check_float(
     field: str, value: Any, *, min_value: float | None = None, max_value: float | None = None,
     min_inclusive: bool = True,
 ) -> float:
+    lo = "-inf" if min_value is None else min_value
+    hi = "inf" if max_value is None else max_value
+    bracket = "[" if min_inclusive else "("
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{field}={value!r} must be a number")
+        raise ConfigError(f"{field}={value!r} must be a number; allowed values: numbers in {bracket}{lo}, {hi}]")
     value = float(value)
     lo_ok = min_value is None or (value >= min_value if min_inclusive else value > min_value)
     hi_ok = max_value is None or value <= max_value
     if not (lo_ok and hi_ok) or value != value:
-        lo = "-inf" if min_value is None else min_value
-        hi = "inf" if max_value is None else max_value
-        bracket = "[" if min_inclusive else "("
         raise ConfigError(f"{field}={value!r} is out of range; allowed values: numbers in {bracket}{lo}, {hi}]")
     return value
 

@@ -427,3 +427,207 @@ def test_grounder_resume_refuses_other_data_or_config(tiny_warmup, tmp_path):
     prov = recipe.run(dict(cfg, resume=True))
     assert prov["epochs_run"] == 3 and (tmp_path / "g" / "train_state.pt").read_bytes() == before
     assert load_warmup(tiny_warmup)[0].batch_size == (20,)
+
+
+# =============================================================== 4. the main job: kill -9, provider faults, secrets
+SECRET = "sk-test-SECRET-1234"
+
+
+@pytest.fixture(scope="module")
+def shared_stages(tmp_path_factory):
+    """Warm-up and grounder folders shared by the main-job runs below (the recipe reuses them)."""
+    return tmp_path_factory.mktemp("stages")
+
+
+def main_job(run_dir: Path, stages: Path, *extra: str) -> list[str]:
+    return [sys.executable, str(ROOT / "recipes" / "gapl_ppo.py"), "scenario=merge", f"out={run_dir / 'run'}",
+            "warmup.samples=40", "warmup.workers=1", "warmup.horizon=4", f"warmup.out={stages / 'wu'}",
+            f"grounder.out={stages / 'g'}", "grounder.max_epochs=2", "ppo.num_envs=1", "ppo.frames_per_batch=8",
+            "ppo.minibatch=8", "ppo.epochs=1", "eval.episodes=1", f"llm.cache_path={run_dir / 'cache.sqlite'}",
+            "progress=false", "env.vehicles_count=5", "ppo.d_model=16", *extra]
+
+
+def _integrity(path: Path) -> str:
+    conn = sqlite3.connect(path)
+    try:
+        return conn.execute("PRAGMA integrity_check").fetchone()[0]
+    finally:
+        conn.close()
+
+
+def test_main_job_kill9_resume_flaky_provider_and_no_secret_in_artifacts(tmp_path, shared_stages, monkeypatch):
+    """One tiny run of recipes/gapl_ppo.py against a local fake OpenAI-compatible provider that fails
+    every 4th request (no transport retries), with a fake API key in OPENAI_API_KEY:
+
+    * kill -9 at a random moment after the first checkpoint; the checkpoint, the LLM cache and the
+      warm-up dataset are intact; ``resume=true`` continues from the checkpoint (at most one
+      checkpoint interval lost) and finishes;
+    * failed requests below ``llm.max_failure_ratio`` are marked fallbacks, counted in the summary;
+    * the key reached the provider but appears in no file of the run, the stages, the cache or
+      the job's output.
+    """
+    from gapl.warmup import load_warmup
+
+    monkeypatch.setenv("OPENAI_API_KEY", SECRET)
+    interval, total = 8, 64
+    run = tmp_path / "run"
+    with FakeOpenAI(cycle=["ok", "ok", "ok", "500"]) as srv:
+        cmd = main_job(tmp_path, shared_stages, "llm.model=openai/fake-model", f"llm.api_base={srv.api_base}",
+                       "llm.num_retries=0", "llm.timeout=10", f"ppo.total_frames={total}", "checkpoint_every=1")
+        log1 = open(tmp_path / "job1.log", "wb")
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=log1, stderr=subprocess.STDOUT, start_new_session=True)
+        _wait_for(run / "checkpoint.pt", proc, timeout=300)
+        time.sleep(random.Random().uniform(0.0, 4.0))
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        log1.close()
+        # ---- after the kill: every artifact loads
+        state = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=False)
+        assert state["frames"] < total, "the run finished before the kill; raise ppo.total_frames"
+        logged = _csv_steps(run / "logs" / "train" / "scalars" / "frames.csv")
+        assert 0 <= max(logged) - state["frames"] <= interval  # at most one checkpoint interval lost
+        assert [h["frames"] for h in json.loads((run / "history.json").read_text())] == list(
+            range(interval, state["frames"] + 1, interval))
+        assert _integrity(tmp_path / "cache.sqlite") == "ok"
+        data, _ = load_warmup(shared_stages / "wu")
+        assert data.batch_size == (8,) and torch.isfinite(data["effects"]).all()
+        # ---- resume
+        res = subprocess.run(cmd + ["resume=true"], cwd=tmp_path, capture_output=True, timeout=400)
+        assert res.returncode == 0, res.stderr.decode()[-3000:]
+        requests = len(srv.requests)
+        auth = {h.get("Authorization") or h.get("authorization") for h in srv.headers}
+    history = json.loads((run / "history.json").read_text())
+    assert [h["frames"] for h in history] == list(range(interval, total + 1, interval))  # continued, not restarted
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["frames"] == total and summary["llm_backend"] == "openai/fake-model"
+    # every 4th request failed: marked fallbacks, counted, training went on (0.25 < max_failure_ratio 0.5)
+    assert summary["llm_fallbacks_train"] > 0 and summary["llm_train"]["transport_errors"] > 0
+    assert summary["llm_train"]["fallbacks"] == summary["llm_train"]["transport_errors"]
+    final = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert final["frames"] == total and _integrity(tmp_path / "cache.sqlite") == "ok"
+    # ---- secrets: the key was sent to the provider, and is in no artifact
+    assert auth == {f"Bearer {SECRET}"} and requests > 0
+    (tmp_path / "job2.log").write_bytes(res.stdout + res.stderr)
+    files = [p for root in (tmp_path, shared_stages) for p in root.rglob("*") if p.is_file()]
+    assert any(p.name == "checkpoint.pt" for p in files) and any(p.suffix == ".sqlite" for p in files)
+    assert any(p.name == "gapl_ppo.log" for p in files)  # hydra's job log lands in the cwd
+    leaks = [str(p) for p in files if SECRET.encode() in p.read_bytes()]
+    assert leaks == []
+    lost_frames = max(logged) - state["frames"]
+    count("kill -9: PPO training (main job)", 1, 1, lost=0)
+    injected = sum(1 for i in range(requests) if i % 4 == 3)  # the fake server's 500s, both runs
+    count("provider: HTTP 500 in the main job (every 4th request, no retries)", injected, injected)
+    count("secrets: files searched for the fake key", len(files), len(files))
+    print(f"killed at frame {state['frames']}, {lost_frames} logged frames after the checkpoint, "
+          f"{len(files)} files searched, {requests} requests")
+
+
+def test_main_job_stops_when_the_provider_keeps_failing(tmp_path, shared_stages, monkeypatch):
+    monkeypatch.setenv("OPENAI_API_KEY", SECRET)
+    with FakeOpenAI(default="500") as srv:
+        res = subprocess.run(main_job(tmp_path, shared_stages, "llm.model=openai/fake-model",
+                                      f"llm.api_base={srv.api_base}", "llm.num_retries=1", "llm.failure_window=6",
+                                      "ppo.total_frames=32"), cwd=tmp_path, capture_output=True, text=True, timeout=400)
+        requests = len(srv.requests)
+    assert res.returncode == 2, res.stderr[-3000:]
+    assert "error: llm.max_failure_ratio: 6 of the last 6 LLM evaluations fell back (ratio 1.00 > " \
+           "max_failure_ratio=0.5" in res.stderr
+    assert requests == 12  # 6 states x (1 try + 1 retry), then the run stopped
+    assert not (tmp_path / "run" / "summary.json").exists()
+    assert SECRET not in res.stderr + res.stdout
+    count("provider: always HTTP 500 (main job stops past max_failure_ratio)", requests, requests)
+
+
+# =============================================================== 5. configuration errors, before any work
+@pytest.mark.parametrize("change,match", [
+    (dict(scenario="city"), r"scenario='city' is not allowed; allowed values: \['highway', 'merge', 'roundabout', "
+                            r"'intersection'\]"),
+    (dict(epochs=3), r"grounder config: unknown key\(s\) \['epochs'\]; allowed keys: \['data', "),
+    (dict(model={"arch": "transformer", "width": 8}), r"model: unknown key\(s\) \['width'\]; allowed keys: \['arch', "
+                                                      r"'d_model', 'dropout', 'n_heads', 'n_layers'\]"),
+    (dict(model={"arch": "rnn"}), r"model.arch='rnn' is not allowed; allowed values: \['transformer', 'mlp'\]"),
+    (dict(model={"dropout": 1.5}), r"model.dropout=1.5 is out of range; allowed values: numbers in \[0.0, 0.99\]"),
+    (dict(train={"lr": "fast"}), r"train.lr='fast' must be a number; allowed values: numbers in \(0.0, 1.0\]"),
+    (dict(train={"val_fraction": 1.5}), r"train.val_fraction=1.5 is out of range; allowed values: numbers in "
+                                        r"\(0.0, 0.9\]"),
+    (dict(train={"max_epochs": 0}), r"train.max_epochs=0 is out of range; allowed values: integers in \[1, inf\]"),
+    (dict(train={"lr": 1e-3, "momentum": 0.9}), r"train: unknown key\(s\) \['momentum'\]; allowed keys: \['batch_size'"),
+    (dict(limit_samples=0), r"limit_samples=0 is out of range"),
+    (dict(resume="yes"), r"resume='yes' is not allowed; allowed values: \[True, False\]"),
+])
+def test_train_grounder_config_errors_name_field_and_allowed_values(tmp_path, change, match):
+    cfg = grounder_cfg(tmp_path / "no-data-here", tmp_path / "out")
+    for key, value in change.items():
+        cfg[key] = dict(cfg[key], **value) if isinstance(value, dict) and key in ("model", "train") else value
+    with pytest.raises(ConfigError, match=match):
+        load_recipe("train_grounder").run(cfg)  # validated before the (missing) data is read
+    assert not (tmp_path / "out").exists()
+
+
+def test_train_grounder_recipe_rejects_unknown_scenario_before_work(tmp_path):
+    res = subprocess.run([sys.executable, str(ROOT / "recipes" / "train_grounder.py"), "scenario=city",
+                          f"out={tmp_path / 'out'}"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "error: scenario='city' is not allowed; allowed values: ['highway'" in res.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(horizon=-3), r"horizon=-3 is out of range; allowed values: integers in \[1, 1000\]"),
+    (dict(horizon="ten"), r"horizon='ten' must be an integer; allowed values: integers in \[1, 1000\]"),
+    (dict(gamma=1.5), r"gamma=1.5 is out of range; allowed values: numbers in \(0.0, 1.0\]"),
+    (dict(speed_jitter=-0.1), r"speed_jitter=-0.1 is out of range"),
+    (dict(num_rollouts=0), r"num_rollouts=0 is out of range"),
+    (dict(vehicles_count=1), r"vehicles_count=1 is out of range; allowed values: integers in \[2, 50\]"),
+    (dict(workers=2.5), r"workers=2.5 must be an integer"),
+])
+def test_warmup_config_errors_name_field_and_allowed_values(tmp_path, kwargs, match):
+    from gapl.warmup import WarmupConfig
+
+    with pytest.raises(ConfigError, match=match):
+        WarmupConfig(out=str(tmp_path / "w"), **kwargs)
+    assert not (tmp_path / "w").exists()
+
+
+@pytest.fixture(scope="module")
+def gapl_ppo_recipe():
+    return load_recipe("gapl_ppo")
+
+
+def compose_gapl_ppo(tmp_path: Path, *overrides: str) -> dict:
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base=None):
+        cfg = compose("gapl_ppo", overrides=[f"out={tmp_path / 'run'}", f"warmup.out={tmp_path / 'wu'}",
+                                             f"grounder.out={tmp_path / 'g'}", f"llm.cache_path={tmp_path / 'c.sqlite'}",
+                                             "progress=false", *overrides])
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+@pytest.mark.parametrize("override,match", [
+    ("scenario=city", r"scenario='city' is not allowed; allowed values: \['highway', 'merge', 'roundabout', "
+                      r"'intersection'\]"),
+    ("warmup.horizon=0", r"horizon=0 is out of range; allowed values: integers in \[1, 1000\]"),
+    ("warmup.horizon=-2", r"horizon=-2 is out of range"),
+    ("decision.w_gro=-0.1", r"w_gro=-0.1 is out of range; allowed values: numbers in \[0.0, 1.0\]"),
+    ("decision.w_env=2", r"w_env=2.0 is out of range; allowed values: numbers in \[0.0, 1.0\]"),
+    ("llm.max_failure_ratio=2", r"max_failure_ratio=2.0 is out of range; allowed values: numbers in \[0.0, 1.0\]"),
+    ("llm.temperature=hot", r"temperature='hot' must be a number; allowed values: numbers in \[0.0, 2.0\]"),
+    ("+llm.api_key=sk-x", r"llm: unknown key\(s\) \['api_key'\]; allowed keys: \["),
+    ("env.vehicles_count=ten", r"vehicles_count='ten' must be an integer; allowed values: integers in \[2, 50\]"),
+])
+def test_gapl_ppo_config_errors_before_any_work(gapl_ppo_recipe, tmp_path, override, match):
+    cfg = compose_gapl_ppo(tmp_path, override)
+    with pytest.raises(ConfigError, match=match):
+        gapl_ppo_recipe.run(cfg)
+    assert not (tmp_path / "wu").exists() and not (tmp_path / "g").exists()
+
+
+def test_hydra_rejects_unknown_keys_of_the_recipes():
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import ConfigCompositionException
+
+    for name, key in (("gapl_ppo", "ppo.epochz=3"), ("grounder", "train.momentum=0.9"), ("warmup", "horizn=3")):
+        with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base=None):
+            with pytest.raises(ConfigCompositionException, match=key.split("=")[0]):
+                compose(name, overrides=[key])

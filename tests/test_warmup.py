@@ -107,3 +107,8 @@ def test_recipe_rejects_bad_override_before_work(tmp_path):
     res = subprocess.run([sys.executable, str(ROOT / "recipes" / "warmup.py"), "horizn=3"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode != 0 and "horizn" in res.stderr
+    # forced past hydra's struct check: the recipe names the allowed keys
+    res = subprocess.run([sys.executable, str(ROOT / "recipes" / "warmup.py"), "+horizn=3", f"out={tmp_path / 'x'}"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "warm-up config: unknown key(s) ['horizn']; allowed keys: ['env'" in res.stderr
+    assert not (tmp_path / "x").exists()
