@@ -120,6 +120,7 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times):
     p, d = cfg["ppo"], cfg["decision"]
     uses_llm = evaluator is not None
     n_obs = env.observation_spec["observation"].shape[-2:]
+    torch.manual_seed(cfg["seed"])  # the same initial policy for every preset of a seed (fair ablations)
     actor, critic = make_actor_critic(env.action_spec, p["seq_len"], n_obs[0], n_obs[1], d_model=p["d_model"],
                                       mask_key=LLM_CANDIDATES_KEY if (d["mask_actions"] and uses_llm) else None)
     with torch.no_grad():
@@ -195,7 +196,7 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times):
                 import io
 
                 buf = io.BytesIO()
-                torch.save({"loss": loss_mod.state_dict(), "distiller": distiller.state_dict(),
+                torch.save({"loss": loss_mod.state_dict(), "actor": actor.state_dict(), "distiller": distiller.state_dict(),
                             "reward_norm": reward_norm.state_dict(), "optim": optim.state_dict(),
                             "torch_rng": torch.get_rng_state(), "batch": batch_idx, "frames": frames_done,
                             "config": cfg}, buf)
