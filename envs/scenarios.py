@@ -13,7 +13,7 @@
 * info keys that reach the tensordict, cast to numpy (TorchRL's default info reader fails on
   highway-env's plain Python bools and floats): ``crashed``, ``speed`` [m/s],
   ``ego_acceleration`` [m/s^2], ``ego_steering`` [rad], ``reward_components`` (a vector in
-  :data:`REWARD_COMPONENTS` order, 0 where a scenario has no such term); and the scene facts
+  :data:`REWARD_COMPONENTS` order, 0 where a scenario has no such term, all 0 after a reset); and the scene facts
   the LLM prompt needs but the observation lacks: ``ego_position`` [m, world frame],
   ``ego_heading`` [rad], ``ego_lane`` (index of the ego's lane on its road segment, 0 = leftmost),
   ``lanes_count`` (lanes on that segment), ``can_lane_left`` / ``can_lane_right`` (a lane exists
@@ -200,6 +200,9 @@ class GAPLInfoWrapper(gym.Wrapper):
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
+        # highway-env fills the reset info's reward terms for a random ``action_space.sample()`` whose
+        # RNG ``reset(seed=)`` does not seed (and no action was taken): report zeros instead
+        info = {k: v for k, v in info.items() if k != "rewards"}
         return obs, self._info(info)
 
     def step(self, action):

@@ -631,3 +631,46 @@ def test_hydra_rejects_unknown_keys_of_the_recipes():
         with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base=None):
             with pytest.raises(ConfigCompositionException, match=key.split("=")[0]):
                 compose(name, overrides=[key])
+
+
+# =============================================================== 6. determinism
+def first_ppo_batch(ckpt: Path, num_envs: int, seed: int = 0, frames: int = 12):
+    from torchrl.collectors import Collector
+
+    from gapl.grounder_train import load_grounder
+    from gapl.llm.evaluator import LLMConfig
+    from gapl.pipeline import make_gapl_env
+    from gapl.policy import make_actor_critic
+    from gapl.utility import Distiller, RunningNorm
+
+    g, _ = load_grounder(ckpt)
+    torch.manual_seed(seed)
+    env = make_gapl_env("merge", num_envs=num_envs, grounder_checkpoint=str(ckpt), vehicles_count=5, seed=seed,
+                        distiller=Distiller(g.target_mean, g.target_std), reward_norm=RunningNorm(),
+                        llm_config=LLMConfig(cache_path=None))
+    n_obs = env.observation_spec["observation"].shape[-2:]
+    actor, _ = make_actor_critic(env.action_spec, 4, n_obs[0], n_obs[1], d_model=16, n_heads=2, n_layers=1)
+    with torch.no_grad():
+        actor(env.reset())  # materialise lazy modules, as the recipe's probe does
+    collector = Collector(env, actor, frames_per_batch=frames, total_frames=frames, auto_register_policy_transforms=False)
+    try:
+        batch = next(iter(collector))
+    finally:
+        collector.shutdown()
+    return batch
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_same_seed_gives_the_same_first_ppo_batch(tmp_path, num_envs):
+    """Same seed and config: bit-identical first batch (observations, LLM and grounder effects,
+    actions, log-probs, shaped rewards), also with 2 envs in a ParallelEnv. The warm-up dataset's
+    determinism (1 vs 2 workers, killed vs uninterrupted) is tested in tests/test_warmup.py."""
+    ckpt = tiny_grounder_checkpoint(tmp_path / "g.pt")
+    a, b = first_ppo_batch(ckpt, num_envs), first_ppo_batch(ckpt, num_envs)
+    keys = sorted(a.keys(True, True), key=str)
+    assert keys == sorted(b.keys(True, True), key=str) and ("next", "reward") in keys
+    for key in keys:
+        assert torch.equal(a[key], b[key]), f"{key} differs between two runs with the same seed"
+    if num_envs == 1:
+        c = first_ppo_batch(ckpt, num_envs, seed=1)
+        assert not torch.equal(a["observation"], c["observation"])  # the seed matters
