@@ -169,6 +169,9 @@ def test_invalid_answers_are_retried_then_marked(fake_key):
     (dict(max_failure_ratio=1.5), r"max_failure_ratio=1.5.*\[0.0, 1.0\]"),
     (dict(max_failure_ratio="half"), r"max_failure_ratio='half' must be a number"),
     (dict(failure_window=0), r"failure_window=0.*\[1, 100000\]"),
+    (dict(api_base="http://user:sk-x@127.0.0.1:8000/v1"), "api_base must not carry credentials"),
+    (dict(api_base="https://example.test/v1?key=sk-x"), "api_base must not carry credentials"),
+    (dict(api_base="127.0.0.1:8000"), r"api_base='127.0.0.1:8000' must be an http\(s\) URL or null"),
     (dict(max_failures=3), r"llm: unknown key\(s\) \['max_failures'\]; allowed keys: \[.*'max_failure_ratio'"),
 ])
 def test_bad_llm_config(kwargs, match):
@@ -262,8 +265,11 @@ def _distinct_states(n):
     return [scene_data([(100, 4, 25, 0), (12.0 + 3 * i, 0, -1, 0)]) for i in range(n)]
 
 
-def test_failure_ratio_below_limit_keeps_going_and_counts(fake_key):
+def test_failure_ratio_below_limit_keeps_going_and_counts(fake_key, caplog):
     # every third request fails (no transport retries): 1/3 of the states fall back, limit 0.5
+    import logging
+
+    caplog.set_level(logging.INFO, logger="gapl.llm")
     with FakeOpenAI(cycle=["ok", "ok", "500"]) as srv:
         ev = LLMEffectEvaluator(LLMConfig(model="openai/fake-model", api_base=srv.api_base, cache_path=None,
                                           num_retries=0, concurrency=1, max_failure_ratio=0.5, failure_window=6))
@@ -271,6 +277,10 @@ def test_failure_ratio_below_limit_keeps_going_and_counts(fake_key):
         ev.close()
     assert valid == [True, True, False] * 4
     assert ev.counters.fallbacks == 4 and ev.counters.transport_errors == 4
+    # every fallback is logged, as a warning on a 1-2-5 schedule
+    logged = [(r.levelname, r.getMessage().split(":")[0]) for r in caplog.records if "LLM fallback #" in r.getMessage()]
+    assert logged == [("WARNING", "LLM fallback #1"), ("WARNING", "LLM fallback #2"), ("INFO", "LLM fallback #3"),
+                      ("INFO", "LLM fallback #4")]
 
 
 def test_failure_ratio_above_limit_stops_with_clear_error(fake_key):

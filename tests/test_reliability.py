@@ -361,12 +361,12 @@ def _overrides(cfg: dict, prefix: str = "") -> list[str]:
     return out
 
 
-def _wait_for(path: Path, proc, timeout: float = 180.0) -> None:
+def _wait_until(condition, proc, timeout: float = 300.0) -> None:
     deadline = time.time() + timeout
-    while not path.exists():
-        assert proc.poll() is None, f"the job ended (rc {proc.returncode}) before {path.name} appeared"
-        assert time.time() < deadline, f"{path} did not appear within {timeout} s"
-        time.sleep(0.02)
+    while not condition():
+        assert proc.poll() is None, f"the job ended (rc {proc.returncode}) before the kill point"
+        assert time.time() < deadline, f"the kill point was not reached within {timeout} s"
+        time.sleep(0.01)
 
 
 def _csv_steps(path: Path) -> list[int]:
@@ -383,8 +383,10 @@ def test_kill9_during_grounder_training_then_resume(tiny_warmup, tmp_path):
     cmd = [sys.executable, str(ROOT / "recipes" / "train_grounder.py"), *_overrides(cfg)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     state_path = out / "train_state.pt"
-    _wait_for(state_path, proc)
-    time.sleep(random.Random().uniform(0.0, 1.0))  # a random point while it trains
+    csv = out / "logs" / "train" / "scalars" / "val_loss.csv"
+    target = random.Random().randint(1, 30)  # a random epoch, then a random moment within it
+    _wait_until(lambda: len(_csv_steps(csv)) >= target, proc)
+    time.sleep(random.Random().uniform(0.0, 0.05))
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     state = load_train_state(state_path)  # atomic writes: the state on disk always loads
@@ -402,13 +404,13 @@ def test_kill9_during_grounder_training_then_resume(tiny_warmup, tmp_path):
     final = load_train_state(state_path)
     assert final["finished"] and final["history"]["epoch"] == list(range(cfg["train"]["max_epochs"]))
     assert meta["epochs_run"] == cfg["train"]["max_epochs"]
-    # the same model as an uninterrupted run (same process-independent RNG streams)
+    # bit for bit the model of an uninterrupted run (all RNG streams are in the training state)
     ref_out = tmp_path / "ref"
     load_recipe("train_grounder").run(grounder_cfg(tiny_warmup, ref_out))
     ref, ref_meta = load_grounder(ref_out / "grounder.pt")
     for (name, a), b in zip(model.state_dict().items(), ref.state_dict().values()):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=f"{name} differs from the uninterrupted run")
-    assert meta["best_val_loss"] == pytest.approx(ref_meta["best_val_loss"], rel=1e-5)
+        assert torch.equal(a, b), f"{name} differs from the uninterrupted run"
+    assert meta["best_val_loss"] == ref_meta["best_val_loss"]
     count("kill -9: grounder training", 1, 1, lost=0)
     print(f"killed after epoch {killed_at}")
 
@@ -476,8 +478,10 @@ def test_main_job_kill9_resume_flaky_provider_and_no_secret_in_artifacts(tmp_pat
                        "llm.num_retries=0", "llm.timeout=10", f"ppo.total_frames={total}", "checkpoint_every=1")
         log1 = open(tmp_path / "job1.log", "wb")
         proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=log1, stderr=subprocess.STDOUT, start_new_session=True)
-        _wait_for(run / "checkpoint.pt", proc, timeout=300)
-        time.sleep(random.Random().uniform(0.0, 4.0))
+        target = random.Random().randint(1, total // interval - 3)  # after a random checkpoint ...
+        _wait_until(lambda: (run / "history.json").exists() and len(json.loads(
+            (run / "history.json").read_text())) >= target, proc)
+        time.sleep(random.Random().uniform(0.0, 0.3))  # ... at a random moment of the next batch
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
         log1.close()

@@ -122,6 +122,17 @@ class LLMConfig:
         for secret in ("api_key", "key", "token"):
             if secret in self.extra:
                 raise ConfigError(f"extra.{secret}: API keys are read from the environment, never from config")
+        if self.api_base is not None:
+            from urllib.parse import parse_qs, urlsplit
+
+            if not isinstance(self.api_base, str) or not self.api_base.startswith(("http://", "https://")):
+                raise ConfigError(f"api_base={self.api_base!r} must be an http(s) URL or null")
+            url = urlsplit(self.api_base)
+            if url.username or url.password or any(k.lower() in ("key", "api_key", "token", "access_token")
+                                                   for k in parse_qs(url.query)):
+                # the config is copied into checkpoints and summaries: it must never carry a credential
+                raise ConfigError("api_base must not carry credentials (user:password@ or a key/token query "
+                                  "parameter); API keys are read from the environment, never from config")
 
     @property
     def provider(self) -> str:
@@ -317,9 +328,13 @@ class LLMEffectEvaluator:
         with self._lock:
             self.counters.fallbacks += 1
             n_fallbacks = self.counters.fallbacks
-        log.warning("LLM fallback #%d: no valid answer for this state (transport errors so far: %d, invalid "
-                    "answers so far: %d); it gets llm_valid=False and the grounder-only utility", n_fallbacks,
-                    self.counters.transport_errors, self.counters.parse_failures)
+        # every fallback is logged; as a warning on a 1-2-5 schedule (1, 2, 5, 10, 20, ...) so a long
+        # run with a flaky provider does not flood the log
+        digits = str(n_fallbacks)
+        level = logging.WARNING if digits[0] in "125" and set(digits[1:]) <= {"0"} else logging.INFO
+        log.log(level, "LLM fallback #%d: no valid answer for this state (transport errors so far: %d, invalid "
+                "answers so far: %d); it gets llm_valid=False and the grounder-only utility", n_fallbacks,
+                self.counters.transport_errors, self.counters.parse_failures)
         return np.zeros((N_ACTIONS, 4)), False
 
     def evaluate(self, online_data: list[dict], horizon: int) -> tuple[np.ndarray, np.ndarray]:
