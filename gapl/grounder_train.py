@@ -29,7 +29,7 @@ import torch
 from gapl.config import ConfigError, check_float, check_int
 from gapl.effects import EFFECT_NAMES
 from gapl.grounder import GrounderConfig, build_grounder, grounder_loss
-from gapl.io import atomic_write_bytes, package_versions
+from gapl.io import atomic_write_bytes, package_versions, remove_stale_temps
 
 CHECKPOINT_FORMAT = "gapl-grounder-v1"
 TRAIN_STATE_FORMAT = "gapl-grounder-train-state-v1"
@@ -137,6 +137,8 @@ def train_grounder(
     history: dict[str, list] = {"epoch": [], "train": [], "val": [], "train_dims": [], "val_dims": []}
     best, best_state, since, start, finished = math.inf, copy.deepcopy(model.state_dict()), 0, 0, False
     fingerprint = _fingerprint((obs_train, eff_train, obs_val, eff_val), model_cfg, cfg) if checkpoint else None
+    if checkpoint is not None:
+        remove_stale_temps(checkpoint)  # left by a kill during a save
     if checkpoint is not None and resume and Path(checkpoint).exists():
         state = load_train_state(checkpoint)
         if state["fingerprint"] != fingerprint:

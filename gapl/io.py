@@ -33,6 +33,19 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         raise
 
 
+def remove_stale_temps(path: str | os.PathLike, pattern: str | None = None) -> int:
+    """Delete the temporary files a killed :func:`atomic_write_bytes` of ``path`` left behind
+    (``.<name>.*.tmp`` next to it; with ``pattern``, every ``.<pattern>.*.tmp`` in the directory
+    ``path``). Call it only when no other writer of those files runs. Returns how many were removed."""
+    path = Path(path)
+    directory, name = (path, pattern) if pattern is not None else (path.parent, path.name)
+    removed = 0
+    for tmp in directory.glob(f".{name}.*.tmp"):
+        tmp.unlink(missing_ok=True)
+        removed += 1
+    return removed
+
+
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n").encode())
 

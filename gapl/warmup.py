@@ -43,7 +43,7 @@ import numpy as np
 
 from gapl.actions import N_ACTIONS
 from gapl.config import ConfigError, check_choice, check_int, check_keys
-from gapl.io import atomic_save_npz, atomic_write_json, package_versions
+from gapl.io import atomic_save_npz, atomic_write_json, package_versions, remove_stale_temps
 from gapl.rollouts import RolloutConfig, simulate_effects
 
 _ENV_KNOBS = (
@@ -161,6 +161,8 @@ def chunk_path(out: str | os.PathLike, episode: int) -> Path:
 
 
 def _chunks_on_disk(out: str | os.PathLike) -> dict[int, int]:
+    if (Path(out) / "chunks").is_dir():  # before any worker starts: a kill -9 mid-write leaves a temp file
+        remove_stale_temps(Path(out) / "chunks", "ep*.npz")
     found = {}
     for p in sorted((Path(out) / "chunks").glob("ep*.npz")):
         try:

@@ -397,9 +397,12 @@ def test_kill9_during_grounder_training_then_resume(tiny_warmup, tmp_path):
     assert logged == list(range(len(logged))) and len(logged) <= state["epoch"] + 1
     assert state["history"]["epoch"] == list(range(state["epoch"] + 1))
     killed_at = state["epoch"]
+    partial = out / ".train_state.pt.k9xq1.tmp"  # what a kill during a save leaves (the target stays intact)
+    partial.write_bytes(state_path.read_bytes()[:1000])
     res = subprocess.run(cmd[:2] + _overrides(dict(cfg, resume=True)), cwd=ROOT, capture_output=True, text=True,
                          timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
+    assert not partial.exists()  # stale temp files are removed on resume
     model, meta = load_grounder(out / "grounder.pt", scenario="merge", n_vehicles=5)
     final = load_train_state(state_path)
     assert final["finished"] and final["history"]["epoch"] == list(range(cfg["train"]["max_epochs"]))

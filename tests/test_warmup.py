@@ -66,9 +66,12 @@ def test_kill_and_resume(tmp_path):
     chunks_before = sorted(p.name for p in (out / "chunks").glob("ep*.npz"))
     assert chunks_before, "no chunk was written before the kill"
     assert not (out / "meta.json").exists()
-    assert not list((out / "chunks").glob("*.tmp"))  # no partial chunk is left as a chunk
+    for chunk in (out / "chunks").glob("ep*.npz"):  # a partial write is never left as a chunk (only as a temp file)
+        with np.load(chunk) as z:
+            assert z["effects"].shape[0] == z["step"].shape[0] > 0
     res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
+    assert not list((out / "chunks").glob(".*.tmp"))  # the resume removed any temp file the kill left
     data, meta = load_warmup(out)
     assert meta["states"] == 12 and data.batch_size == (12,)
     assert meta["states_resumed_from_chunks"] >= 1
