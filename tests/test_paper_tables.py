@@ -1,0 +1,273 @@
+"""recipes/paper_tables.py: plan, config errors, the report on fake results, the tiny budget end to end."""
+
+import importlib.util
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+from scipy import stats
+
+from gapl.config import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def recipe():
+    spec = importlib.util.spec_from_file_location("paper_tables_under_test", ROOT / "recipes" / "paper_tables.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the class is created
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def config(tmp_path, **budget_changes):
+    """The yaml config as the recipe sees it, with tmp directories (and changes to the tiny budget)."""
+    cfg = OmegaConf.load(ROOT / "recipes" / "config" / "paper_tables.yaml")
+    cfg.pop("hydra")
+    cfg.budget = "tiny"
+    cfg.runs, cfg.artifacts, cfg.out = str(tmp_path / "runs"), str(tmp_path / "art"), str(tmp_path / "out")
+    cfg.llm.cache_path = str(tmp_path / "cache.sqlite")
+    cfg.progress = False
+    for k, v in budget_changes.items():
+        OmegaConf.update(cfg, f"budgets.tiny.{k}", v, merge=False)
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def cli(tmp_path, *extra):
+    return [sys.executable, str(ROOT / "recipes" / "paper_tables.py"), "budget=tiny", f"runs={tmp_path / 'runs'}",
+            f"artifacts={tmp_path / 'art'}", f"out={tmp_path / 'out'}", f"llm.cache_path={tmp_path / 'c.sqlite'}",
+            *extra]
+
+
+# ------------------------------------------------------------------------------------------ plan
+
+
+def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
+    pt = recipe()
+    cfg = config(tmp_path)
+    cfg["budget"] = "small"
+    pt.validate(cfg)
+    cells, tables = pt.make_plan(cfg)
+    # the GAPL highway run of seed 0 is one cell for Tables 1 and 2, Fig. 3 at L = 10 and App. F's blue
+    t1 = next(e for e in tables["table1"] if e["scenario"] == "highway" and e["method"] == "gapl")
+    t2 = next(e for e in tables["table2"] if e["scenario"] == "highway" and e["preset"] == "gapl")
+    f3 = next(e for e in tables["fig3"] if e["scenario"] == "highway" and e["length"] == 10)
+    af = next(e for e in tables["appf"] if e["scenario"] == "highway" and e["config"] == "blue")
+    assert t1["trains"] == t2["trains"] and len(t1["trains"]) == 2
+    assert f3["trains"] == af["trains"] == t1["trains"][:1]  # sensitivity studies: seed 0 only in this budget
+    t3 = {e["size"]: e for e in tables["table3"]}
+    inter = next(e for e in tables["table1"] if e["scenario"] == "intersection" and e["method"] == "gapl")
+    assert t3[2400]["evals"] == inter["evals"][:1]
+    assert cells[t3[0]["trains"][0]].meta["preset"] == "wo_sim"  # size 0: no grounder
+    # the warm-ups of Table 3 form a chain: each starts from the next smaller one's episodes
+    arts = sorted((c for c in cells.values() if c.kind == "artifact" and c.meta["scenario"] == "intersection"
+                   and c.meta["horizon"] == 10), key=lambda c: c.meta["samples"])
+    assert [c.meta["samples"] for c in arts] == [800, 1200, 1800, 2400]
+    for small, big in zip(arts, arts[1:]):
+        assert small.key in big.deps and big.meta["seed_chunks_from"] == small.meta["warmup"]
+    # every training cell waits for its artifact; trained evaluations for their training run
+    for c in cells.values():
+        if c.kind == "train":
+            assert any(cells[d].kind == "artifact" for d in c.deps)
+            assert c.config["ppo"]["total_frames"] == 4096 and c.config["resume"] is True
+        if c.kind == "eval" and c.meta["train"]:
+            assert c.deps == (c.meta["train"],) and c.config["checkpoint"].endswith("checkpoint.pt")
+    keys = pt.needed(cells, tables, list(pt.TABLES))
+    kinds = [cells[k].kind for k in keys]
+    assert kinds == sorted(kinds, key=["artifact", "train", "eval"].index)
+    est = pt.estimate(cells, keys, cfg)
+    assert est["to_run"] == len(keys) == len(cells)
+    assert est["wall_s"] < 2 * 3600, est  # the small budget is sized to fit in 2 hours here
+    # only Table 4: Table 1's evaluations of its scenarios and what they need, nothing else
+    t4 = pt.needed(cells, tables, ["table4"])
+    assert all(cells[k].meta["scenario"] in ("roundabout", "intersection") for k in t4)
+    assert not any(cells[k].kind == "train" and cells[k].meta["preset"] in ("wo_llm",) for k in t4)
+
+
+@pytest.mark.parametrize("override,match", [
+    ("budget=huge", "budget='huge' is not allowed; allowed values: ['tiny', 'small', 'paper']"),
+    ("tables=[table1,table9]", "tables[]='table9' is not allowed"),
+    ("budgets.tiny.seeds=[]", "budgets.tiny.seeds=[] must be a non-empty list"),
+    ("budgets.tiny.table1.methods=[gapl,cadet]", "budgets.tiny.table1.methods[]='cadet' is not allowed"),
+    ("budgets.tiny.table4.scenarios=[highway]", "must be one of Table 1's scenarios"),
+    ("weight_configs.red=[0.5,0.5,0.5]", "must sum to 1"),
+    ("+budgets.tiny.train_overrides.ppo.nope=1", "recipes/gapl_ppo.py has no config field 'ppo.nope'"),
+])
+def test_config_errors_before_any_work(tmp_path, override, match):
+    res = subprocess.run(cli(tmp_path, override), cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and match in res.stderr, res.stderr[-2000:]
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "art").exists()
+
+
+def test_a_cell_made_with_another_config_is_refused(tmp_path):
+    pt = recipe()
+    cfg = config(tmp_path)
+    cells, tables = pt.make_plan(cfg)
+    keys = pt.needed(cells, tables, ["table1"])
+    cell = next(cells[k] for k in keys if cells[k].kind == "train")
+    cell.dir.mkdir(parents=True)
+    other = json.loads(json.dumps(cell.config))
+    other["ppo"]["lr"] = 1.0
+    (cell.dir / "cell.json").write_text(json.dumps({"config": other}))
+    with pytest.raises(ConfigError, match=r"another config \(fields \['ppo.lr'\] differ\)"):
+        pt.check_existing(cells, keys)
+
+
+def test_warmup_chunks_are_reused_only_for_the_same_identity(tmp_path):
+    pt = recipe()
+    src, dst, alien = tmp_path / "w40", tmp_path / "w80", tmp_path / "other"
+    for d in (src, alien):
+        (d / "chunks").mkdir(parents=True)
+    (src / "warmup_config.json").write_text(json.dumps({"horizon": 10}))
+    for e in range(3):
+        (src / "chunks" / f"ep{e:06d}.npz").write_bytes(b"x" * (e + 1))
+    assert pt._seed_chunks(str(src), str(dst)) == 3
+    assert sorted(p.name for p in (dst / "chunks").iterdir()) == ["ep000000.npz", "ep000001.npz", "ep000002.npz"]
+    assert pt._seed_chunks(str(src), str(dst)) == 0  # already there
+    (alien / "warmup_config.json").write_text(json.dumps({"horizon": 12}))
+    assert pt._seed_chunks(str(src), str(alien)) == 0  # another identity: nothing copied
+    assert not list((alien / "chunks").iterdir())
+
+
+# --------------------------------------------------------------------- the report on fake results
+
+# per seed: (collision rate, ADE, FDE, env return)
+FAKE = {"gapl": [(0.0, 5.0, 8.0, 20.0), (0.125, 6.0, 9.0, 18.0), (0.125, 7.0, 10.0, 22.0)],
+        "world_model": [(0.25, 9.0, 12.0, 10.0), (0.375, 8.0, 14.0, 12.0), (0.5, 10.0, 13.0, 11.0)],
+        "idm_mobil": [(0.25, 4.0, 6.0, 9.0), (0.375, 5.0, 7.0, 9.5), (0.5, 6.0, 8.0, 8.0)]}  # same CR, less return
+
+
+def welch_p(a, b):
+    na, nb = len(a), len(b)
+    va, vb = stats.tvar(a), stats.tvar(b)
+    se2 = va / na + vb / nb
+    t = (sum(a) / na - sum(b) / nb) / math.sqrt(se2)
+    df = se2**2 / ((va / na) ** 2 / (na - 1) + (vb / nb) ** 2 / (nb - 1))
+    return 2 * stats.t.sf(abs(t), df)
+
+
+def write_fake_results(pt, cells, tables):
+    by_eval = {}
+    for e in tables["table1"]:
+        for i, k in enumerate(e["evals"]):
+            by_eval[k] = FAKE[e["method"]][i]
+    for c in cells.values():
+        seed = c.meta.get("seed", 0)
+        cr, ade, fde, ret = by_eval.get(c.key, (1.0, 1.0, 1.0, 1.0))
+        if c.kind == "eval":
+            res = {"per_seed": {str(seed): {"crashed": cr, "ade": ade, "fde": fde, "env_return": ret,
+                                            "decision_ms": 2.0 + seed, "llm_calls_per_step": 0.5,
+                                            "llm_prompts_per_step": 1.0}}}
+        elif c.kind == "train":
+            res = {"llm_calls_per_step_train": 0.25, "llm_cache_hit_rate_train": 0.5,
+                   "history": [{"frames": 32, "episode_return_env": 1.0, "episode_return_shaped": -1.0,
+                                "episodes": 2, "crashes": 1},
+                               {"frames": 64, "episode_return_env": 3.0 + seed, "episode_return_shaped": 0.0,
+                                "episodes": 2, "crashes": 0}]}
+        else:
+            res = {}
+        c.dir.mkdir(parents=True, exist_ok=True)
+        if c.kind == "eval":
+            track = [[10.0 * t, 4.0] for t in range(5)]
+            (c.dir / "episodes.jsonl").write_text(json.dumps({
+                "planner": c.meta["planner"], "trajectory": track, "target": [[x, 0.0] for x, _ in track],
+                "crashed": False, "ade": ade, "fde": fde, "steps": 4}) + "\n")
+        (c.dir / "result.json").write_text(json.dumps({"wall_s": 1.0, "result": res}))
+
+
+def test_report_on_fake_results_known_means_stds_and_p_values(tmp_path):
+    pt = recipe()
+    cfg = config(tmp_path, seeds=[0, 1, 2], sensitivity_seeds=[0, 1, 2])
+    cells, tables = pt.make_plan(cfg)
+    write_fake_results(pt, cells, tables)
+    info = {"command": "python recipes/paper_tables.py budget=tiny", "date": "2026-01-01T00:00:00", "wall_s": 1.0,
+            "ran": 0, "skipped": len(cells), "failed": {}, "cells_wall_s": 1.0 * len(cells)}
+    results = pt.write_report(cfg, cells, tables, list(pt.TABLES), info, Path(cfg["out"]))
+    md = (Path(cfg["out"]) / "tables.md").read_text()
+    t1 = results["tables"]["table1"]["merge"]
+    assert t1["best_baseline"] == "world_model"  # ties with idm_mobil on CR, higher return
+    gapl_cr = [100 * v[0] for v in FAKE["gapl"]]
+    assert t1["methods"]["gapl"]["cr"]["mean"] == pytest.approx(1 / 12)
+    assert t1["methods"]["gapl"]["cr"]["std"] == pytest.approx(stats.tstd(gapl_cr) / 100)
+    for i, metric in enumerate(("cr", "ade", "fde", "reward")):
+        expected = welch_p([v[i] for v in FAKE["gapl"]], [v[i] for v in FAKE["world_model"]])
+        assert t1["welch"][metric]["p"] == pytest.approx(expected), metric
+    # the markdown rows: CR in %, bold best per row, the best baseline named, the p-values printed
+    p_cr = pt_fmt_p(welch_p([v[0] for v in FAKE["gapl"]], [v[0] for v in FAKE["world_model"]]))
+    assert (f"| merge | CR [%] | **8.33 ± 7.22** | 37.50 ± 12.50 | 37.50 ± 12.50 | World model (LLMCWM-like) | "
+            f"{p_cr} |") in md
+    assert "|  | ADE [m] | 6.00 ± 1.00 | **5.00 ± 1.00** | 9.00 ± 1.00 |" in md
+    assert "|  | Reward (env return) | **20.00 ± 2.00** | 8.83 ± 0.76 | 11.00 ± 1.00 |" in md
+    # Table 4: decision time per step, prompts and calls, the paper's numbers where it has them
+    assert "| merge | GAPL | 3.0 ± 1.0 | 1.00 ± 0.00 | 0.50 ± 0.00 | 0.25 ± 0.00 (cache hits 50 %) | — | — |" in md
+    # App F: last training batch's return over seeds (3, 4, 5)
+    assert results["tables"]["appf"]["merge"]["blue"]["train_env_return"]["mean"] == pytest.approx(4.0)
+    # the comparison with the paper: GAPL 8.33 % vs the paper's 2.72 % on merge, inside our 95 % CI
+    comp = results["paper_comparison"]["merge"]
+    assert comp["paper_cr_percent"] == 2.72 and comp["level"] == "agree" and comp["ranking"] == "agree"
+    assert comp["significance"] == ("agree" if t1["welch"]["cr"]["p"] < 0.05 else "disagree")
+    assert "Why (to be written by the engineer" in md and "gapl-rules/v1" in md
+    for name in ("training_curves_merge.png", "fig3_rollout_length.png", "appf_training_curves.png",
+                 "case_study.png"):
+        assert name in results["plots"] and (Path(cfg["out"]) / name).stat().st_size > 1000
+    assert json.loads((Path(cfg["out"]) / "results.json").read_text())["tables"]["table1"]["merge"]["best_baseline"] \
+        == "world_model"
+
+
+def pt_fmt_p(p):
+    from gapl.tables import fmt_p
+
+    return fmt_p(p)
+
+
+def test_report_says_what_is_missing(tmp_path):
+    pt = recipe()
+    cfg = config(tmp_path)
+    cells, tables = pt.make_plan(cfg)
+    info = {"command": "x", "date": "d", "wall_s": 0.0, "ran": 0, "skipped": 0, "failed": {}, "cells_wall_s": 0.0}
+    results = pt.write_report(cfg, cells, tables, ["table1"], info, Path(cfg["out"]))
+    assert set(results["incomplete"]) == set(pt.TABLES) and not results["tables"]
+    assert "Not generated yet: 0 of" in (Path(cfg["out"]) / "tables.md").read_text()
+
+
+# ---------------------------------------------------------------------------------- end to end
+
+
+def test_tiny_budget_end_to_end_then_resume_skips_finished_cells(tmp_path):
+    t0 = time.time()
+    res = subprocess.run(cli(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=600)
+    first = time.time() - t0
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+    out = tmp_path / "out"
+    md = (out / "tables.md").read_text()
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["tables"]) == {"table1", "table2", "table3", "fig3", "appf", "table4"}
+    assert results["run"]["ran"] == 7 and results["run"]["skipped"] == 0
+    for row in ("| merge | CR [%] |", "|  | ADE [m] |", "|  | FDE [m] |", "|  | Reward (env return) |",
+                "| 0 | 0 | no grounder (preset wo_sim) |", "| 60 | 24000 | gapl |", "| merge | 10 |",
+                "| merge | blue (0.3, 0.6, 0.1) |", "| merge | World model (LLMCWM-like) |"):
+        assert row in md, row
+    t1 = results["tables"]["table1"]["merge"]
+    assert set(t1["methods"]) == {"gapl", "idm_mobil", "world_model"}
+    assert t1["methods"]["gapl"]["cr"]["n"] == 1 and t1["welch"]["cr"]["p"] is None  # one seed: n/a
+    assert "gapl-rules/v1" in md and "Compared with the paper's Table 1" in md
+    assert {"case_study.png", "training_curves_merge.png"} <= set(results["plots"])
+    # the evaluation records hold trajectories; the training run its checkpoint and history
+    rec = json.loads((tmp_path / "runs" / "eval" / "merge" / "idm_mobil-s0" / "episodes.jsonl").read_text()
+                     .splitlines()[0])
+    assert rec["planner"] == "idm_mobil" and len(rec["trajectory"]) == rec["steps"] + 1
+    assert list((tmp_path / "runs" / "train" / "merge").glob("gapl-*-s0/checkpoint.pt"))
+    # a rerun reuses every finished cell and rewrites the same tables
+    t0 = time.time()
+    res = subprocess.run(cli(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    second = time.time() - t0
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "7 cells, 0 to run" in res.stdout and "0 cells run, 7 skipped" in res.stdout
+    again = json.loads((out / "results.json").read_text())
+    assert again["tables"]["table1"] == results["tables"]["table1"]
+    assert second < first / 2, (first, second)
