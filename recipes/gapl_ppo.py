@@ -54,7 +54,8 @@ def stage_grounder(cfg: dict, data, meta) -> Path:
     obs, eff = data["observation"], data["effects"]
     tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
     mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2])
-    model, hist = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, progress=cfg["progress"])
+    model, hist = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, progress=cfg["progress"],
+                                 checkpoint=out / "train_state.pt", resume=cfg["resume"])
     metrics = effect_metrics(predict(model, obs[va]).numpy(), eff[va].numpy())
     save_grounder(ckpt, model, {"scenario": cfg["scenario"], "features": list(FEATURES), "data_identity": meta["identity"],
                                 "data_states": meta["states"], "train_config": tcfg.__dict__, "val_metrics": metrics})
@@ -86,6 +87,7 @@ def make_env_for(cfg: dict, ckpt, distiller, reward_norm, evaluator, *, num_envs
 def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dict):
     import torch
 
+    from gapl.io import remove_stale_temps
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
     from gapl.utility import Distiller, RunningNorm
 
@@ -95,7 +97,14 @@ def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dic
     distiller, reward_norm = Distiller(mean, std), RunningNorm()
     uses_llm = cfg["preset"] in ("gapl", "wo_sim")
     evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"])) if uses_llm else None
-    env = make_env_for(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=p["num_envs"], seed=cfg["seed"])
+    state_path, done_batches = out / "checkpoint.pt", 0
+    if cfg["resume"] and state_path.exists():
+        remove_stale_temps(state_path)  # left by a kill during a checkpoint write
+        remove_stale_temps(out / "history.json")
+        done_batches = torch.load(state_path, map_location="cpu", weights_only=False)["batch"]
+    # a resumed run goes on with new episodes (env seed offset by the batches done), not a replay of the first ones
+    env = make_env_for(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=p["num_envs"],
+                       seed=cfg["seed"] + 1_000_003 * done_batches)
     try:
         return _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times)
     except BaseException:
@@ -137,6 +146,8 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times):
     if cfg["resume"] and state_path.exists():
         state = torch.load(state_path, map_location="cpu", weights_only=False)
         loss_mod.load_state_dict(state["loss"])
+        if "actor" in state:
+            actor.load_state_dict(state["actor"])
         distiller.load_state_dict(state["distiller"])
         reward_norm.load_state_dict(state["reward_norm"])
         optim.load_state_dict(state["optim"])
@@ -219,6 +230,8 @@ def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm):
 
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
 
+    if cfg["eval"]["episodes"] == 0:
+        return [], None
     uses_llm = cfg["preset"] in ("gapl", "wo_sim")
     evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"])) if uses_llm else None
     env = make_env_for(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=1, seed=10_000 + cfg["seed"])
@@ -239,27 +252,60 @@ def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm):
     return episodes, counters
 
 
-def run(cfg: dict) -> dict:
-    import torch
+def validate(cfg: dict):
+    """Check every value of the config before any work; returns the ``LLMConfig``.
 
-    from gapl.config import ConfigError, check_choice
-    from gapl.io import atomic_write_json
+    Each error names the field and the allowed values (``gapl.config.ConfigError``)."""
+    from gapl.config import ConfigError, check_choice, check_float, check_int
+    from gapl.grounder_train import TrainConfig
     from gapl.llm.evaluator import LLMConfig
     from gapl.pipeline import PRESETS, preset_weights
+    from gapl.utility import UTILITY_BASELINES
+    from gapl.warmup import WarmupConfig
 
     check_choice("preset", cfg["preset"], PRESETS)
     check_choice("resume", cfg["resume"], (True, False))
-    from gapl.utility import UTILITY_BASELINES
-
-    check_choice("decision.utility_baseline", cfg["decision"]["utility_baseline"], UTILITY_BASELINES)
-    preset_weights(cfg["preset"], cfg["decision"]["w_llm"], cfg["decision"]["w_gro"], cfg["decision"]["w_env"])
-    llm_cfg = LLMConfig(**cfg["llm"])  # validates before any work
+    check_choice("progress", cfg["progress"], (True, False))
+    check_int("seed", cfg["seed"], min_value=0)
+    check_int("checkpoint_every", cfg["checkpoint_every"], min_value=1)
+    w = cfg["warmup"]
+    WarmupConfig(scenario=cfg["scenario"], samples=w["samples"], horizon=w["horizon"], num_rollouts=w["num_rollouts"],
+                 vehicles_count=cfg["env"]["vehicles_count"], env=dict(cfg["env"]["knobs"]), workers=w["workers"],
+                 seed=0, out=w["out"])
+    g = cfg["grounder"]
+    TrainConfig(lr=g["lr"], max_epochs=g["max_epochs"], patience=g["patience"])
+    d = cfg["decision"]
+    check_float("decision.alpha", d["alpha"], min_value=0.0, max_value=1.0)
+    check_choice("decision.utility_baseline", d["utility_baseline"], UTILITY_BASELINES)
     for key in ("w_llm", "w_gro", "w_env"):
-        from gapl.config import check_float
+        check_float(f"decision.{key}", d[key], min_value=0.0, max_value=1.0)
+    preset_weights(cfg["preset"], d["w_llm"], d["w_gro"], d["w_env"])
+    check_int("decision.top_n", d["top_n"], min_value=1, max_value=5)
+    check_choice("decision.mask_actions", d["mask_actions"], (True, False))
+    p = cfg["ppo"]
+    for key, lo in (("num_envs", 1), ("frames_per_batch", 1), ("total_frames", 1), ("epochs", 1), ("minibatch", 1),
+                    ("seq_len", 1), ("d_model", 8)):
+        check_int(f"ppo.{key}", p[key], min_value=lo)
+    for key in ("gamma", "lmbda"):
+        check_float(f"ppo.{key}", p[key], min_value=0.0, max_value=1.0)
+    for key, hi in (("clip", 1.0), ("entropy", 10.0), ("lr", 1.0), ("distiller_lr", 1.0), ("lambda_ppo", 100.0),
+                    ("lambda_dis", 100.0), ("max_grad_norm", 1e6)):
+        check_float(f"ppo.{key}", p[key], min_value=0.0, max_value=hi)
+    if p["frames_per_batch"] % p["num_envs"]:
+        raise ConfigError(f"ppo.frames_per_batch={p['frames_per_batch']} must be a multiple of "
+                          f"ppo.num_envs={p['num_envs']}")
+    if p["d_model"] % 4:
+        raise ConfigError(f"ppo.d_model={p['d_model']} must be a multiple of 4 (the attention heads)")
+    check_int("eval.episodes", cfg["eval"]["episodes"], min_value=0)  # 0: no evaluation stage
+    return LLMConfig(**cfg["llm"])
 
-        check_float(f"decision.{key}", cfg["decision"][key], min_value=0.0, max_value=1.0)
-    if cfg["ppo"]["frames_per_batch"] % cfg["ppo"]["num_envs"]:
-        raise ConfigError("ppo.frames_per_batch must be a multiple of ppo.num_envs")
+
+def run(cfg: dict) -> dict:
+    import torch
+
+    from gapl.io import atomic_write_json
+
+    llm_cfg = validate(cfg)
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
     times = {}
@@ -281,9 +327,9 @@ def run(cfg: dict) -> dict:
         "llm_backend": llm_cfg.backend if cfg["preset"] in ("gapl", "wo_sim") else None,
         "frames": history[-1]["frames"] if history else 0,
         "eval_episodes": n,
-        "collision_rate": sum(e["crashed"] for e in episodes) / n,
-        "eval_return_env": sum(e["return_env"] for e in episodes) / n,
-        "eval_return_shaped": sum(e["return_shaped"] for e in episodes) / n,
+        "collision_rate": sum(e["crashed"] for e in episodes) / n if n else None,
+        "eval_return_env": sum(e["return_env"] for e in episodes) / n if n else None,
+        "eval_return_shaped": sum(e["return_shaped"] for e in episodes) / n if n else None,
         "llm_calls_per_step_train": train_llm["calls_per_step"] if train_llm else 0.0,
         "llm_cache_hit_rate_train": train_llm["cache_hit_rate"] if train_llm else None,
         "llm_fallbacks_train": train_llm["fallbacks"] if train_llm else None,

@@ -46,6 +46,15 @@ def test_plain_ppo_preset_runs(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["llm_backend"] is None and summary["llm_calls_per_step_train"] == 0.0
+    # the checkpoint holds the actor's weights (recipes/evaluate.py loads them)
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert len(state["actor"]) > 0 and state["frames"] == 32
+    # resuming with nothing left to train evaluates the saved actor, without an evaluation when episodes=0
+    res = subprocess.run(tiny(tmp_path, "preset=wo_distiller", "ppo.total_frames=32", "resume=true", "eval.episodes=0"),
+                         cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["eval_episodes"] == 0 and summary["collision_rate"] is None and summary["frames"] == 32
 
 
 @pytest.mark.parametrize("override,match", [("preset=fancy", "preset='fancy'"), ("decision.w_llm=1.5", "w_llm=1.5"),

@@ -622,6 +622,14 @@ def compose_gapl_ppo(tmp_path: Path, *overrides: str) -> dict:
     ("llm.temperature=hot", r"temperature='hot' must be a number; allowed values: numbers in \[0.0, 2.0\]"),
     ("+llm.api_key=sk-x", r"llm: unknown key\(s\) \['api_key'\]; allowed keys: \["),
     ("env.vehicles_count=ten", r"vehicles_count='ten' must be an integer; allowed values: integers in \[2, 50\]"),
+    ("ppo.gamma=1.5", r"ppo.gamma=1.5 is out of range; allowed values: numbers in \[0.0, 1.0\]"),
+    ("ppo.num_envs=0", r"ppo.num_envs=0 is out of range"),
+    ("eval.episodes=-1", r"eval.episodes=-1 is out of range"),
+    ("checkpoint_every=0", r"checkpoint_every=0 is out of range"),
+    ("decision.alpha=1.5", r"decision.alpha=1.5 is out of range"),
+    ("decision.top_n=7", r"decision.top_n=7 is out of range; allowed values: integers in \[1, 5\]"),
+    ("decision.utility_baseline=zero", r"utility_baseline='zero' is not allowed; allowed values: \['actions', 'none'\]"),
+    ("grounder.lr=0", r"lr=0.0 is out of range"),
 ])
 def test_gapl_ppo_config_errors_before_any_work(gapl_ppo_recipe, tmp_path, override, match):
     cfg = compose_gapl_ppo(tmp_path, override)

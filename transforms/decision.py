@@ -7,7 +7,8 @@ tensordict) and the env reward of the step (the output), and write:
 * ``DistillerTransform``: ``("gapl", "u_llm")`` and ``("gapl", "u_gro")`` for the executed action,
   ``u_llm = alpha D(o^LLM[a]) + (1 - alpha) Nor(r_env)`` and
   ``u_gro = alpha psi(o^GRO[a]) + (1 - alpha) Nor(r_env)``; where the LLM answer was invalid,
-  ``u_llm`` falls back to ``u_gro`` (counted in ``llm_fallback_steps``). With
+  ``u_llm`` falls back to ``u_gro`` (counted in ``llm_fallback_steps``; in the ``llm_only`` mode of
+  the w/o SIM ablation, which has no grounder, the utility term is 0 instead). With
   ``baseline="actions"`` (the default, see ``gapl.utility.UTILITY_BASELINES``) the utility of the
   executed action is taken relative to the mean utility of the 5 actions in the same state, i.e.
   ``D(o^LLM[a]) - mean_b D(o^LLM[b])`` and ``psi(o^GRO[a]) - mean_b psi(o^GRO[b])``;
@@ -94,6 +95,9 @@ class DistillerTransform(Transform):
         if valid is not None and self.mode == "distill":
             self.llm_fallback_steps += int((~valid).sum())
             u_llm = torch.where(valid, u_llm, u_gro)
+        elif valid is not None and self.mode == "llm_only":  # no grounder to fall back on: a neutral utility
+            self.llm_fallback_steps += int((~valid).sum())
+            u_llm = u_gro = torch.where(valid, u_llm, (1 - self.alpha) * nr)
         next_tensordict.set(U_LLM_KEY, u_llm.unsqueeze(-1).to(torch.float32))
         next_tensordict.set(U_GRO_KEY, u_gro.unsqueeze(-1).to(torch.float32))
         return next_tensordict
