@@ -44,7 +44,7 @@ decision:
 ppo:
   num_envs: 4              # parallel envs (Appendix A)
   frames_per_batch: 256
-  total_frames: 2048       # small budget; paper: 4 envs x 1000 steps per ... (see README)
+  total_frames: 4096       # small budget (GAPL stops crashing after ~1.5k on highway, docs/decision.md); paper-size: README
   epochs: 4
   minibatch: 128
   gamma: 0.95
@@ -59,7 +59,7 @@ ppo:
   d_model: 64
   max_grad_norm: 0.5
 eval:
-  episodes: 4
+  episodes: 8              # deterministic evaluation episodes (0: none)
 progress: true
 
 hydra:
