@@ -47,7 +47,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = ROOT / "recipes" / "config"
 TABLES = ("table1", "table2", "table3", "fig3", "appf", "table4")
 BUDGETS = ("tiny", "small", "paper")
-TOP_KEYS = ("budget", "tables", "out", "runs", "artifacts", "workers", "horizon", "dry_run", "progress",
+TOP_KEYS = ("budget", "tables", "out", "runs", "artifacts", "workers", "horizon", "dry_run", "report_only", "progress",
             "llm", "method_labels", "weight_configs", "case_study", "estimate", "budgets")
 BUDGET_KEYS = ("seeds", "sensitivity_seeds", "frames", "frames_per_batch", "num_envs", "eval_episodes", "eval_max_steps", "warmup_samples",
                "vehicles_count", "grounder", "train_overrides", "table1", "table2", "table3", "fig3", "appf", "table4")
@@ -129,7 +129,7 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
         check_choice("tables[]", t, TABLES)
     check_int("workers", cfg["workers"], min_value=1, max_value=16)
     check_int("horizon", cfg["horizon"], min_value=1, max_value=100)
-    for key in ("dry_run", "progress"):
+    for key in ("dry_run", "report_only", "progress"):
         check_choice(key, cfg[key], (True, False))
     check_keys("method_labels", cfg["method_labels"], PLANNERS)
     for name, w in cfg["weight_configs"].items():
@@ -1177,7 +1177,10 @@ def run(cfg: dict[str, Any], command: str | None = None) -> dict[str, Any]:
             c = cells[k]
             print(f"  {'done' if c.done else 'todo'} {k} ~{c.estimate_s / 60:.1f} min: {c.command()}")
         return {"estimate": est, "cells": keys}
-    status = execute(cells, keys, cfg, log)
+    if cfg["report_only"]:  # tables from the cells finished so far; unfinished ones are reported missing
+        status = {"ran": 0, "skipped": sum(cells[k].done for k in keys), "failed": {}}
+    else:
+        status = execute(cells, keys, cfg, log)
     cells_wall = sum(json.loads(c.result_path.read_text())["wall_s"] for c in cells.values() if c.done)
     run_info = {"command": command or f"python recipes/paper_tables.py budget={cfg['budget']}",
                 "date": _dt.datetime.now().isoformat(timespec="seconds"), "wall_s": round(time.time() - t0, 1),

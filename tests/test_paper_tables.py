@@ -235,6 +235,15 @@ def test_report_says_what_is_missing(tmp_path):
     assert "Not generated yet: 0 of" in (Path(cfg["out"]) / "tables.md").read_text()
 
 
+def test_report_only_runs_nothing_and_reports_the_missing_cells(tmp_path):
+    pt = recipe()
+    cfg = dict(config(tmp_path), report_only=True, tables=["table1"])
+    out = pt.run(cfg)
+    assert out["run"]["ran"] == 0 and "table1" in out["incomplete"]
+    assert not (tmp_path / "art").exists()  # no warm-up, no training
+    assert "Not generated yet" in (tmp_path / "out" / "tables.md").read_text()
+
+
 # ---------------------------------------------------------------------------------- end to end
 
 

@@ -10,6 +10,7 @@ artifacts: artifacts/paper # warm-up data and grounders, one per (scenario, N, L
 workers: 2                 # cells run at the same time (separate processes)
 horizon: 10                # L of every table but Fig. 3 (warm-up rollouts, LLM prompt)
 dry_run: false             # print the plan and the time estimate, run nothing
+report_only: false         # write the tables from the cells finished so far, run nothing
 progress: true             # one line per finished cell
 llm:
   model: gapl-rules/v1     # any litellm model string; gapl-rules/v1 is rule-based, not a language model
