@@ -9,6 +9,7 @@ Checkpoints every ``checkpoint_every`` batches; ``resume=true`` continues after 
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import sys
 import time
@@ -154,7 +155,11 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times):
         torch.set_rng_state(state["torch_rng"])
         start_batch, frames_done = state["batch"], state["frames"]
     remaining = p["total_frames"] - frames_done
-    logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
+    loggers = [CSVLogger(exp_name="train", log_dir=str(out / "logs"))]
+    if importlib.util.find_spec("tensorboard") is not None:  # TensorBoard too, when it is installed
+        from torchrl.record.loggers import TensorboardLogger
+
+        loggers.append(TensorboardLogger(exp_name="train", log_dir=str(out / "tensorboard")))
     history = json.loads((out / "history.json").read_text()) if (cfg["resume"] and (out / "history.json").exists()) else []
     t0 = time.time()
     if remaining > 0:
@@ -200,7 +205,8 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times):
             history.append(row)
             for k, v in row.items():
                 if isinstance(v, (int, float)) and v is not None:
-                    logger.log_scalar(k, v, step=frames_done)
+                    for logger in loggers:
+                        logger.log_scalar(k, v, step=frames_done)
             bar.update(batch.numel())
             bar.set_postfix(ret_env=row["episode_return_env"], ret_shaped=row["episode_return_shaped"])
             if batch_idx % cfg["checkpoint_every"] == 0 or frames_done >= p["total_frames"]:
