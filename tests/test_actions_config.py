@@ -46,3 +46,19 @@ def test_checks_name_field_and_allowed_values():
         check_float("w_llm", 1.5, min_value=0.0, max_value=1.0)
     with pytest.raises(ConfigError, match="w_llm=nan"):
         check_float("w_llm", float("nan"), min_value=0.0, max_value=1.0)
+
+
+def test_atomic_write_replaces_whole_file_with_usual_permissions(tmp_path):
+    import os
+    import stat
+
+    from gapl.io import atomic_write_bytes, atomic_write_json
+
+    target = tmp_path / "sub" / "a.json"
+    atomic_write_json(target, {"x": 1})
+    atomic_write_bytes(target, b'{"x": 2}')
+    assert target.read_bytes() == b'{"x": 2}'
+    assert [p.name for p in target.parent.iterdir()] == ["a.json"]  # no temp file left
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(target.stat().st_mode) == 0o666 & ~umask
