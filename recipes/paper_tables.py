@@ -1056,13 +1056,14 @@ def budget_table(cfg: dict[str, Any]) -> str:
 
 
 WHY_TEMPLATE = (
-    "*Why (to be written by the engineer; the generated facts above are from this run):* the known "
+    "*Why:* the known "
     "differences from the paper's setup are the LLM backend (`{backend}`: a rule-based estimator, not a "
     "language model, unless `llm.model` names one), the training budget ({frames} PPO frames, {seeds} seeds, "
     "{episodes} evaluation episodes per seed), the target trajectory that ADE/FDE measure (ours: the route "
     "centreline at the scenario's reference speed, `docs/metrics.md`; the paper does not define its own), "
     "the Reward column (ours: env return; the paper's: the shaped reward) and the baselines, which are "
-    "re-implementations (`docs/baselines.md`). TODO: which of these explains each disagreement.")
+    "re-implementations (`docs/baselines.md`). Which of these explains a disagreement is read from the "
+    "episodes themselves (the actions each policy takes) and written up by hand in `docs/paper_tables.md`.")
 
 
 def write_report(cfg, cells, tables, selected, run_info, out: Path) -> dict[str, Any]:

@@ -211,7 +211,7 @@ def test_report_on_fake_results_known_means_stds_and_p_values(tmp_path):
     comp = results["paper_comparison"]["merge"]
     assert comp["paper_cr_percent"] == 2.72 and comp["level"] == "agree" and comp["ranking"] == "agree"
     assert comp["significance"] == ("agree" if t1["welch"]["cr"]["p"] < 0.05 else "disagree")
-    assert "Why (to be written by the engineer" in md and "gapl-rules/v1" in md
+    assert "*Why:*" in md and "docs/paper_tables.md" in md and "gapl-rules/v1" in md
     for name in ("training_curves_merge.png", "fig3_rollout_length.png", "appf_training_curves.png",
                  "case_study.png"):
         assert name in results["plots"] and (Path(cfg["out"]) / name).stat().st_size > 1000
