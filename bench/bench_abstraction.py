@@ -47,7 +47,7 @@ def record(scenario: str, steps: int, seed: int = 0):
     return meta, datas
 
 
-def effects(data) -> "np.ndarray":
+def effects(data):
     """``[5, 4]`` effects (reward, crash, energy, discomfort) in a fixed action order."""
     import numpy as np
 

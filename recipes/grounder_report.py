@@ -10,7 +10,6 @@ into ``doc``.
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
@@ -47,7 +46,7 @@ def run(cfg: dict, command: str) -> dict:
     from gapl.grounder_train import (
         TrainConfig, effect_metrics, plot_training_curves, predict, save_grounder, split_by_episode, train_grounder,
     )
-    from gapl.io import atomic_write_bytes, atomic_write_json
+    from gapl.io import atomic_write_json
     from gapl.warmup import load_warmup
 
     data, meta = load_warmup(cfg["data"])

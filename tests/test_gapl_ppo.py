@@ -49,7 +49,7 @@ def test_plain_ppo_preset_runs(tmp_path):
     # the checkpoint holds the actor's weights (recipes/evaluate.py loads them)
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     assert len(state["actor"]) > 0 and state["frames"] == 32
-    # resuming with nothing left to train evaluates the saved actor, without an evaluation when episodes=0
+    # resuming with nothing left to train, with eval.episodes=0: a summary without an evaluation stage
     res = subprocess.run(tiny(tmp_path, "preset=wo_distiller", "ppo.total_frames=32", "resume=true", "eval.episodes=0"),
                          cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
