@@ -92,3 +92,18 @@ def make_gapl_env(
         StepCounter(),
     ]
     return TransformedEnv(base, Compose(*stages))
+
+
+def make_gapl_env_from_config(cfg: dict[str, Any], grounder_checkpoint, distiller, reward_norm, evaluator, *,
+                              num_envs: int, seed: int | None):
+    """:func:`make_gapl_env` from a ``recipes/gapl_ppo.py`` config (its ``decision``, ``warmup``, ``ppo`` and
+    ``env`` groups): the env of training, of the recipe's evaluation and of shaped-return replays."""
+    d = cfg["decision"]
+    return make_gapl_env(
+        cfg["scenario"], preset=cfg["preset"], num_envs=num_envs,
+        grounder_checkpoint=str(grounder_checkpoint) if grounder_checkpoint else None,
+        distiller=distiller, reward_norm=reward_norm, alpha=d["alpha"], utility_baseline=d["utility_baseline"],
+        weights=(d["w_llm"], d["w_gro"], d["w_env"]),
+        top_n=d["top_n"], horizon=cfg["warmup"]["horizon"], seq_len=cfg["ppo"]["seq_len"],
+        vehicles_count=cfg["env"]["vehicles_count"], env_knobs=dict(cfg["env"]["knobs"]), seed=seed,
+        evaluator=evaluator)

@@ -33,7 +33,7 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 warnings.filterwarnings("ignore", category=FutureWarning)
 
 TOP_KEYS = ("planner", "scenario", "episodes", "seeds", "workers", "max_steps", "checkpoint", "grounder", "env",
-            "planner_options", "llm", "out", "progress")
+            "planner_options", "llm", "out", "progress", "shaped_from")
 
 
 def episode_seeds(seed: int, episode: int) -> tuple[int, int]:
@@ -44,8 +44,9 @@ def episode_seeds(seed: int, episode: int) -> tuple[int, int]:
     return int(env_seed), int(planner_seed)
 
 
-def checkpoint_for(cfg: dict, seed: int) -> str | None:
-    ckpt = cfg.get("checkpoint")
+def checkpoint_for(cfg: dict, seed: int, key: str = "checkpoint") -> str | None:
+    """``cfg[key]`` (``checkpoint`` or ``shaped_from``) with ``{seed}`` replaced by ``seed``."""
+    ckpt = cfg.get(key)
     return ckpt.replace("{seed}", str(seed)) if isinstance(ckpt, str) else ckpt
 
 
@@ -75,6 +76,12 @@ def validate(cfg: dict) -> None:
     scenario_config(cfg["scenario"], vehicles_count=cfg["env"]["vehicles_count"], **dict(cfg["env"]["knobs"]))
     PlannerOptions(**cfg["planner_options"])
     LLMConfig(**cfg["llm"])
+    if cfg.get("shaped_from") is not None:
+        for s in seeds:
+            path = checkpoint_for(cfg, s, "shaped_from")
+            if not isinstance(path, str) or not os.path.isfile(path):
+                raise FileNotFoundError(f"shaped_from={path!r} (seed {s}) does not exist; it must be a "
+                                        "recipes/gapl_ppo.py checkpoint.pt of a preset with a shaped reward")
     if cfg["planner"] in NEEDS_CHECKPOINT:
         if not cfg["checkpoint"]:
             raise ConfigError(f"planner={cfg['planner']!r} needs checkpoint=<recipes/gapl_ppo.py checkpoint.pt>")
@@ -117,6 +124,24 @@ def build(cfg: dict, seed: int):
     return _WORKER[key]
 
 
+def scorer_for(cfg: dict, seed: int):
+    """The :class:`gapl.shaped_return.ShapedReturnScorer` of ``shaped_from`` for ``seed`` (one per process), or None."""
+    from gapl.shaped_return import ShapedReturnScorer
+
+    path = checkpoint_for(cfg, seed, "shaped_from")
+    if path is None:
+        return None
+    key = ("shaped", path)
+    if key not in _WORKER:
+        scorer = ShapedReturnScorer(path)
+        if scorer.scenario != cfg["scenario"]:
+            from gapl.config import ConfigError
+
+            raise ConfigError(f"shaped_from={path!r} was trained on scenario={scorer.scenario!r}, not {cfg['scenario']!r}")
+        _WORKER[key] = scorer
+    return _WORKER[key]
+
+
 def run_episode(cfg: dict, env, planner, seed: int, episode: int):
     from gapl.metrics import EpisodeTracker, route_reference
 
@@ -143,6 +168,10 @@ def run_episode(cfg: dict, env, planner, seed: int, episode: int):
                             env_seed=env_seed, truncated=truncated, llm_calls=calls - calls0,
                             llm_prompts=prompts - prompts0)
     planner.on_episode_end(record)
+    scorer = scorer_for(cfg, seed)
+    if scorer is not None:  # after the episode: the replay never touches the evaluated env or planner
+        record.shaped_return = scorer.score(record.env_seed, record.actions, record.trajectory)
+        record.extra["shaped_from"] = scorer.checkpoint
     return record
 
 

@@ -71,25 +71,12 @@ def _summary_of(batch, key):
     return batch["next", key].squeeze(-1)[done].float()
 
 
-def make_env_for(cfg: dict, ckpt, distiller, reward_norm, evaluator, *, num_envs: int, seed: int):
-    """The preset's transformed env, built from the recipe config (training and evaluation)."""
-    from gapl.pipeline import make_gapl_env
-
-    d = cfg["decision"]
-    return make_gapl_env(
-        cfg["scenario"], preset=cfg["preset"], num_envs=num_envs, grounder_checkpoint=str(ckpt) if ckpt else None,
-        distiller=distiller, reward_norm=reward_norm, alpha=d["alpha"], utility_baseline=d["utility_baseline"],
-        weights=(d["w_llm"], d["w_gro"], d["w_env"]),
-        top_n=d["top_n"], horizon=cfg["warmup"]["horizon"], seq_len=cfg["ppo"]["seq_len"],
-        vehicles_count=cfg["env"]["vehicles_count"], env_knobs=dict(cfg["env"]["knobs"]), seed=seed,
-        evaluator=evaluator)
-
-
 def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dict):
     import torch
 
     from gapl.io import remove_stale_temps
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+    from gapl.pipeline import make_gapl_env_from_config
     from gapl.utility import Distiller, RunningNorm
 
     p = cfg["ppo"]
@@ -104,8 +91,8 @@ def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dic
         remove_stale_temps(out / "history.json")
         done_batches = torch.load(state_path, map_location="cpu", weights_only=False)["batch"]
     # a resumed run goes on with new episodes (env seed offset by the batches done), not a replay of the first ones
-    env = make_env_for(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=p["num_envs"],
-                       seed=cfg["seed"] + 1_000_003 * done_batches)
+    env = make_gapl_env_from_config(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=p["num_envs"],
+                                    seed=cfg["seed"] + 1_000_003 * done_batches)
     try:
         return _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times)
     except BaseException:
@@ -235,12 +222,13 @@ def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm):
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+    from gapl.pipeline import make_gapl_env_from_config
 
     if cfg["eval"]["episodes"] == 0:
         return [], None
     uses_llm = cfg["preset"] in ("gapl", "wo_sim")
     evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"])) if uses_llm else None
-    env = make_env_for(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=1, seed=10_000 + cfg["seed"])
+    env = make_gapl_env_from_config(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=1, seed=10_000 + cfg["seed"])
     env.eval()
     episodes = []
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():

@@ -52,10 +52,13 @@ TOP_KEYS = ("budget", "tables", "out", "runs", "artifacts", "workers", "horizon"
 BUDGET_KEYS = ("seeds", "sensitivity_seeds", "frames", "frames_per_batch", "num_envs", "eval_episodes", "eval_max_steps", "warmup_samples",
                "vehicles_count", "grounder", "train_overrides", "table1", "table2", "table3", "fig3", "appf", "table4")
 ESTIMATE_KEYS = ("train_frames_per_s", "warmup_samples_per_s", "env_steps_per_s", "episode_steps", "cell_start_s",
-                 "grounder_s", "parallel_speedup")
+                 "grounder_s", "parallel_speedup", "score_steps_per_s")
 # table metric -> (label, field of gapl.metrics.EpisodeRecord, scale, lower is better)
 METRICS = {"cr": ("CR [%]", "crashed", 100.0, True), "ade": ("ADE [m]", "ade", 1.0, True),
            "fde": ("FDE [m]", "fde", 1.0, True), "reward": ("Reward (env return)", "env_return", 1.0, False)}
+SHAPED_METRIC = {"shaped": ("Shaped return (GAPL run's reward)", "shaped_return", 1.0, False)}
+"""Table 1 only: each episode's return under the same-seed GAPL run's shaped reward (score cells)."""
+ALL_METRICS = {**METRICS, **SHAPED_METRIC}
 TRAINED = {"gapl": "gapl", "ppo": "wo_distiller"}  # Table 1 method -> training preset
 PRESET_LABELS = {"gapl": "All (GAPL)", "wo_llm": "w/o LLM", "wo_sim": "w/o SIM", "wo_distiller": "w/o Distiller"}
 
@@ -154,6 +157,7 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
     for key in ("cell_start_s", "grounder_s"):
         check_float(f"estimate.{key}", est[key], min_value=0.0)
     check_float("estimate.parallel_speedup", est["parallel_speedup"], min_value=0.0, min_inclusive=False)
+    check_float("estimate.score_steps_per_s", est["score_steps_per_s"], min_value=0.0, min_inclusive=False)
     check_keys("budgets", cfg["budgets"], BUDGETS)
     for name in (cfg["budget"], "paper"):  # the report puts the budget beside the paper's
         if name not in cfg["budgets"]:
@@ -244,9 +248,9 @@ class Cell:
     """One unit of work: a directory, the job's config, the cells it needs, a time estimate."""
 
     key: str
-    kind: str  # artifact | train | eval
+    kind: str  # artifact | train | eval | score
     dir: Path
-    recipe: str  # gapl_ppo | evaluate (artifact cells use gapl_ppo's stage functions)
+    recipe: str  # gapl_ppo | evaluate | shaped_return (artifact cells use gapl_ppo's stage functions)
     overrides: dict[str, Any]
     config: dict[str, Any]
     deps: tuple[str, ...] = ()
@@ -389,6 +393,23 @@ class PlanBuilder:
                     estimate_s=self.est["cell_start_s"] + steps * per_step)
         return self._add(cell)
 
+    def score(self, evaluation: Cell, gapl_run: Cell) -> Cell:
+        """Shaped return of ``evaluation``'s episodes under ``gapl_run``'s reward (recipes/shaped_return.py)."""
+        key = "score/" + evaluation.key.split("/", 1)[1]
+        if key in self.cells:
+            return self.cells[key]
+        out = self.runs / key
+        o = {"episodes": str(evaluation.dir / "episodes.jsonl"), "checkpoint": str(gapl_run.dir / "checkpoint.pt"),
+             "out": str(out), "progress": False}
+        scenario = evaluation.meta["scenario"]
+        steps = self.b["eval_episodes"] * min(self.est["episode_steps"][scenario], self.b["eval_max_steps"] or 10**9)
+        cell = Cell(key, "score", out, "shaped_return", o, compose("shaped_return", o),
+                    deps=(evaluation.key, gapl_run.key),
+                    meta={"scenario": scenario, "planner": evaluation.meta["planner"], "seed": evaluation.meta["seed"],
+                          "gapl_run": gapl_run.key},
+                    estimate_s=self.est["cell_start_s"] + steps / self.est["score_steps_per_s"])
+        return self._add(cell)
+
     def method(self, scenario: str, method: str, seeds: list[int] | None = None, **train_kw) -> dict[str, Any]:
         """One table entry: a method on a scenario over ``seeds`` (default: the budget's) -> its cells."""
         evals, trains = [], []
@@ -412,6 +433,9 @@ def make_plan(cfg: dict[str, Any]) -> tuple[dict[str, Cell], dict[str, list[dict
     tables: dict[str, list[dict[str, Any]]] = {}
     tables["table1"] = [{**pb.method(s, m), "method": m} for s in b["table1"]["scenarios"]
                         for m in b["table1"]["methods"]]
+    for e in tables["table1"]:  # seed i's episodes scored by the GAPL run of seed i (same scenario)
+        e["scores"] = [pb.score(pb.cells[k], pb.train(e["scenario"], "gapl", seed)).key
+                       for k, seed in zip(e["evals"], b["seeds"])]
     tables["table2"] = [{**pb.method(s, "gapl", preset=pr), "preset": pr} for s in b["table2"]["scenarios"]
                         for pr in b["table2"]["presets"]]
     t3, sens = b["table3"], b["sensitivity_seeds"]
@@ -450,13 +474,13 @@ def _chain_warmups(cells: dict[str, Cell]) -> None:
 def needed(cells: dict[str, Cell], tables: dict[str, list[dict[str, Any]]], selected: list[str]) -> list[str]:
     """Cells the selected tables read, with everything they depend on, in a runnable order."""
     want: set[str] = set()
-    stack = [k for t in selected for e in tables[t] for k in (*e["evals"], *e["trains"])]
+    stack = [k for t in selected for e in tables[t] for k in (*e["evals"], *e["trains"], *e.get("scores", ()))]
     while stack:
         k = stack.pop()
         if k not in want:
             want.add(k)
             stack.extend(cells[k].deps)
-    order = {"artifact": 0, "train": 1, "eval": 2}
+    order = {"artifact": 0, "train": 1, "eval": 2, "score": 3}
     return sorted(want, key=lambda k: (order[cells[k].kind], cells[k].meta.get("samples", 0) if
                                        cells[k].kind == "artifact" else -cells[k].estimate_s, k))
 
@@ -470,15 +494,19 @@ def check_existing(cells: dict[str, Cell], keys: list[str]) -> None:
         if path.exists():
             old = json.loads(path.read_text())["config"]
             new = json.loads(json.dumps(cells[k].config))
-            if old != new:
-                diff = sorted(_diff_keys(old, new))
+            diff = sorted(_diff_keys(old, new))
+            if diff:
                 raise ConfigError(f"{cells[k].dir} holds cell {k} made with another config (fields {diff} differ); "
                                   "use another runs= directory or delete that cell directory")
 
 
 def _diff_keys(a, b, prefix=""):
+    """Fields whose values differ. A key that only one side has and whose value is null there (an
+    option added since, left off) is no difference: the job it describes is the same."""
     if isinstance(a, dict) and isinstance(b, dict):
         for k in set(a) | set(b):
+            if (k in a) != (k in b) and (a.get(k) if k in a else b.get(k)) is None:
+                continue
             yield from _diff_keys(a.get(k), b.get(k), f"{prefix}{k}.")
     elif a != b:
         yield prefix.rstrip(".")
@@ -489,7 +517,7 @@ def estimate(cells: dict[str, Cell], keys: list[str], cfg: dict[str, Any]) -> di
     serial = sum(cells[k].estimate_s for k in todo)
     speedup = cfg["estimate"]["parallel_speedup"] if cfg["workers"] > 1 else 1.0
     by_kind = {kind: sum(cells[k].estimate_s for k in todo if cells[k].kind == kind)
-               for kind in ("artifact", "train", "eval")}
+               for kind in ("artifact", "train", "eval", "score")}
     return {"cells": len(keys), "to_run": len(todo), "serial_s": serial, "wall_s": serial / speedup,
             **{f"{k}_s": v for k, v in by_kind.items()}}
 
@@ -555,7 +583,7 @@ def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
         result["history"] = json.loads((out / "history.json").read_text()) if (out / "history.json").exists() else []
         result["checkpoint"] = str(out / "checkpoint.pt")
     else:
-        summary = _load_recipe("evaluate").run(cfg)
+        summary = _load_recipe("evaluate" if spec["kind"] == "eval" else "shaped_return").run(cfg)
         result = {k: summary[k] for k in ("planner", "scenario", "n_episodes", "seeds", "collision_rate", "per_seed",
                                           "across_seeds", "collision_free", "provenance")}
     record = {"key": spec["key"], "kind": spec["kind"], "meta": spec["meta"], "command": spec["command"],
@@ -617,9 +645,10 @@ def execute(cells: dict[str, Cell], keys: list[str], cfg: dict[str, Any], log) -
 
 
 def per_seed_values(cells: dict[str, Cell], entry: dict[str, Any], field_name: str) -> list[float]:
-    """One value per seed: the mean of ``field_name`` over that seed's evaluation episodes."""
+    """One value per seed: the mean of ``field_name`` over that seed's evaluation episodes
+    (``shaped_return``: from the entry's score cells, the evaluation cells have none)."""
     vals = []
-    for k in entry["evals"]:
+    for k in entry.get("scores", []) if field_name == "shaped_return" else entry["evals"]:
         res = cells[k].result()
         if res is None:
             continue
@@ -628,16 +657,16 @@ def per_seed_values(cells: dict[str, Cell], entry: dict[str, Any], field_name: s
     return vals
 
 
-def entry_stats(cells: dict[str, Cell], entry: dict[str, Any]) -> dict[str, Any]:
+def entry_stats(cells: dict[str, Cell], entry: dict[str, Any], metrics: dict | None = None) -> dict[str, Any]:
     from gapl.tables import aggregate
 
-    return {m: aggregate(per_seed_values(cells, entry, spec[1])) for m, spec in METRICS.items()}
+    return {m: aggregate(per_seed_values(cells, entry, spec[1])) for m, spec in (metrics or METRICS).items()}
 
 
 def _cell_text(stat, metric, best=False) -> str:
     from gapl.tables import fmt_mean_std
 
-    text = fmt_mean_std(stat, scale=METRICS[metric][2])
+    text = fmt_mean_std(stat, scale=ALL_METRICS[metric][2])
     return f"**{text}**" if best and text != "n/a" else text
 
 
@@ -645,7 +674,7 @@ def _best_in_row(stats_by_col: dict[str, dict[str, Any]], metric: str) -> str | 
     vals = {c: s[metric]["mean"] for c, s in stats_by_col.items() if s[metric]["mean"] is not None}
     if not vals:
         return None
-    pick = min if METRICS[metric][3] else max
+    pick = min if ALL_METRICS[metric][3] else max
     return pick(vals, key=vals.get)
 
 
@@ -658,10 +687,10 @@ def build_table1(cfg, cells, entries) -> tuple[str, dict[str, Any]]:
     rows, data = [], {}
     for scenario in dict.fromkeys(e["scenario"] for e in entries):
         es = {e["method"]: e for e in entries if e["scenario"] == scenario}
-        stats = {m: entry_stats(cells, e) for m, e in es.items()}
+        stats = {m: entry_stats(cells, e, ALL_METRICS) for m, e in es.items()}
         best = best_baseline(stats, [m for m in methods if m != "gapl"])
         tests = {}
-        for metric, (label, fld, _scale, _low) in METRICS.items():
+        for metric, (label, fld, _scale, _low) in ALL_METRICS.items():
             tests[metric] = welch(stats["gapl"][metric]["values"], stats[best][metric]["values"]) if best else \
                 {"p": None, "reason": "no baseline"}
             top = _best_in_row(stats, metric)
@@ -1103,9 +1132,15 @@ def write_report(cfg, cells, tables, selected, run_info, out: Path) -> dict[str,
         results["tables"][t] = data
         md += [text, ""]
         if t == "table1":
+            scores = [k for e in entries for k in e.get("scores", ())]
             md += ["p: two-sided Welch's t-test of GAPL's per-seed values against the best baseline's (lowest "
                    "collision rate, ties: highest return), one per metric; n/a with fewer than 2 seeds or both "
-                   "stds 0.", ""]
+                   "stds 0.", "",
+                   "Shaped return: every method's evaluation episodes replayed through the GAPL run of the same "
+                   "scenario and seed (its LLM, grounder, frozen distiller and Nor(r_env), weights (w_llm, w_gro, "
+                   "w_env)) and its shaped reward summed (`recipes/shaped_return.py`, `docs/metrics.md`). It is the "
+                   "quantity GAPL's policy was trained to maximise, so GAPL is favoured by construction. "
+                   f"{sum(cells[k].done for k in scores)} of {len(scores)} score cells finished.", ""]
         if t == "table3":
             md += ["Size 0 has no grounder, so it is the `wo_sim` preset (the utility psi on the LLM's effects); "
                    "psi's normalisation statistics still come from the Table 1 warm-up set, as in "
@@ -1171,7 +1206,8 @@ def run(cfg: dict[str, Any], command: str | None = None) -> dict[str, Any]:
     est = estimate(cells, keys, cfg)
     print(f"paper_tables budget={cfg['budget']} tables={selected}: {est['cells']} cells, {est['to_run']} to run "
           f"(estimated {est['serial_s'] / 60:.0f} min of single-cell time: warm-up/grounder "
-          f"{est['artifact_s'] / 60:.0f}, training {est['train_s'] / 60:.0f}, evaluation {est['eval_s'] / 60:.0f}; "
+          f"{est['artifact_s'] / 60:.0f}, training {est['train_s'] / 60:.0f}, evaluation {est['eval_s'] / 60:.0f}, "
+          f"shaped-return scoring {est['score_s'] / 60:.0f}; "
           f"~{est['wall_s'] / 60:.0f} min wall with workers={cfg['workers']})", flush=True)
     if cfg["dry_run"]:
         for k in keys:

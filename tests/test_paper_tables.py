@@ -79,7 +79,16 @@ def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
             assert c.deps == (c.meta["train"],) and c.config["checkpoint"].endswith("checkpoint.pt")
     keys = pt.needed(cells, tables, list(pt.TABLES))
     kinds = [cells[k].kind for k in keys]
-    assert kinds == sorted(kinds, key=["artifact", "train", "eval"].index)
+    assert kinds == sorted(kinds, key=["artifact", "train", "eval", "score"].index)
+    # Table 1's shaped return: seed s of every method scored by the GAPL run of the same scenario and seed s
+    for e in tables["table1"]:
+        gapl = next(g for g in tables["table1"] if g["scenario"] == e["scenario"] and g["method"] == "gapl")
+        assert len(e["scores"]) == len(e["evals"]) == 2
+        for ev, sc, run in zip(e["evals"], e["scores"], gapl["trains"]):
+            assert cells[sc].kind == "score" and cells[sc].deps == (ev, run)
+            assert cells[sc].config["checkpoint"] == str(cells[run].dir / "checkpoint.pt")
+            assert cells[sc].config["episodes"] == str(cells[ev].dir / "episodes.jsonl")
+    assert not any("scores" in e for t in ("table2", "table3", "fig3", "appf") for e in tables[t])
     est = pt.estimate(cells, keys, cfg)
     assert est["to_run"] == len(keys) == len(cells)
     assert est["wall_s"] < 2 * 3600, est  # the small budget is sized to fit in 2 hours here
@@ -115,6 +124,19 @@ def test_a_cell_made_with_another_config_is_refused(tmp_path):
     other["ppo"]["lr"] = 1.0
     (cell.dir / "cell.json").write_text(json.dumps({"config": other}))
     with pytest.raises(ConfigError, match=r"another config \(fields \['ppo.lr'\] differ\)"):
+        pt.check_existing(cells, keys)
+    # a cell made before an option existed is the same job when that option is null (off) now
+    ev = next(cells[k] for k in keys if cells[k].kind == "eval")
+    ev.dir.mkdir(parents=True)
+    old = json.loads(json.dumps(ev.config))
+    assert old.pop("shaped_from") is None
+    (ev.dir / "cell.json").write_text(json.dumps({"config": old}))
+    other["ppo"]["lr"] = cell.config["ppo"]["lr"]
+    (cell.dir / "cell.json").write_text(json.dumps({"config": other}))
+    pt.check_existing(cells, keys)
+    old["shaped_from"] = "some/checkpoint.pt"  # but not when it was set
+    (ev.dir / "cell.json").write_text(json.dumps({"config": old}))
+    with pytest.raises(ConfigError, match=r"fields \['shaped_from'\] differ"):
         pt.check_existing(cells, keys)
 
 
@@ -158,8 +180,10 @@ def write_fake_results(pt, cells, tables):
             by_eval[k] = FAKE[e["method"]][i]
     for c in cells.values():
         seed = c.meta.get("seed", 0)
-        cr, ade, fde, ret = by_eval.get(c.key, (1.0, 1.0, 1.0, 1.0))
-        if c.kind == "eval":
+        cr, ade, fde, ret = by_eval.get(c.deps[0] if c.kind == "score" else c.key, (1.0, 1.0, 1.0, 1.0))
+        if c.kind == "score":  # the shaped return: twice the env return, a known answer
+            res = {"per_seed": {str(seed): {"shaped_return": 2.0 * ret}}}
+        elif c.kind == "eval":
             res = {"per_seed": {str(seed): {"crashed": cr, "ade": ade, "fde": fde, "env_return": ret,
                                             "decision_ms": 2.0 + seed, "llm_calls_per_step": 0.5,
                                             "llm_prompts_per_step": 1.0}}}
@@ -203,6 +227,9 @@ def test_report_on_fake_results_known_means_stds_and_p_values(tmp_path):
             f"{p_cr} |") in md
     assert "|  | ADE [m] | 6.00 ± 1.00 | **5.00 ± 1.00** | 9.00 ± 1.00 |" in md
     assert "|  | Reward (env return) | **20.00 ± 2.00** | 8.83 ± 0.76 | 11.00 ± 1.00 |" in md
+    assert "|  | Shaped return (GAPL run's reward) | **40.00 ± 4.00** | 17.67 ± 1.53 | 22.00 ± 2.00 |" in md
+    assert t1["welch"]["shaped"]["p"] == pytest.approx(t1["welch"]["reward"]["p"])  # t is scale-invariant
+    assert "9 of 9 score cells finished" in md  # 3 methods x 3 seeds
     # Table 4: decision time per step, prompts and calls, the paper's numbers where it has them
     assert "| merge | GAPL | 3.0 ± 1.0 | 1.00 ± 0.00 | 0.50 ± 0.00 | 0.25 ± 0.00 (cache hits 50 %) | — | — |" in md
     # App F: last training batch's return over seeds (3, 4, 5)
@@ -256,7 +283,7 @@ def test_tiny_budget_end_to_end_then_resume_skips_finished_cells(tmp_path):
     md = (out / "tables.md").read_text()
     results = json.loads((out / "results.json").read_text())
     assert set(results["tables"]) == {"table1", "table2", "table3", "fig3", "appf", "table4"}
-    assert results["run"]["ran"] == 7 and results["run"]["skipped"] == 0
+    assert results["run"]["ran"] == 10 and results["run"]["skipped"] == 0  # 7 jobs + 3 shaped-return scores
     for row in ("| merge | CR [%] |", "|  | ADE [m] |", "|  | FDE [m] |", "|  | Reward (env return) |",
                 "| 0 | 0 | no grounder (preset wo_sim) |", "| 60 | 24000 | gapl |", "| merge | 10 |",
                 "| merge | blue (0.3, 0.6, 0.1) |", "| merge | World model (LLMCWM-like) |"):
@@ -264,6 +291,10 @@ def test_tiny_budget_end_to_end_then_resume_skips_finished_cells(tmp_path):
     t1 = results["tables"]["table1"]["merge"]
     assert set(t1["methods"]) == {"gapl", "idm_mobil", "world_model"}
     assert t1["methods"]["gapl"]["cr"]["n"] == 1 and t1["welch"]["cr"]["p"] is None  # one seed: n/a
+    assert all(t1["methods"][m]["shaped"]["n"] == 1 for m in t1["methods"])  # every method scored
+    scored = json.loads((tmp_path / "runs" / "score" / "merge" / "idm_mobil-s0" / "episodes.jsonl").read_text()
+                        .splitlines()[0])
+    assert scored["shaped_return"] is not None and scored["extra"]["shaped_from"].endswith("checkpoint.pt")
     assert "gapl-rules/v1" in md and "Compared with the paper's Table 1" in md
     assert {"case_study.png", "training_curves_merge.png"} <= set(results["plots"])
     # the evaluation records hold trajectories; the training run its checkpoint and history
@@ -276,7 +307,7 @@ def test_tiny_budget_end_to_end_then_resume_skips_finished_cells(tmp_path):
     res = subprocess.run(cli(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=300)
     second = time.time() - t0
     assert res.returncode == 0, res.stderr[-3000:]
-    assert "7 cells, 0 to run" in res.stdout and "0 cells run, 7 skipped" in res.stdout
+    assert "10 cells, 0 to run" in res.stdout and "0 cells run, 10 skipped" in res.stdout
     again = json.loads((out / "results.json").read_text())
     assert again["tables"]["table1"] == results["tables"]["table1"]
     assert second < first / 2, (first, second)

@@ -41,11 +41,12 @@ estimate:
   warmup_samples_per_s: {highway: 18, merge: 40, roundabout: 12, intersection: 7.9} # L = 10, 2 workers
   env_steps_per_s: {highway: 45, merge: 70, roundabout: 38, intersection: 25}       # one core
   episode_steps: {highway: 30, merge: 20, roundabout: 11, intersection: 13}         # full episodes
+  score_steps_per_s: 10    # shaped-return replay (recipes/shaped_return.py): LLM + grounder + env, one core
   cell_start_s: 10         # process start, imports, env construction
   grounder_s: 20
   parallel_speedup: 1.5    # wall-time gain of workers=2 over workers=1
 budgets:
-  tiny:                    # tests: 1 scenario, 1 seed, 64 frames, 1 short episode per evaluation, 7 cells
+  tiny:                    # tests: 1 scenario, 1 seed, 64 frames, 1 short episode per evaluation, 10 cells
     seeds: [0]
     sensitivity_seeds: [0] # Table 3, Fig. 3, Appendix F
     frames: 64

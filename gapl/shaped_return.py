@@ -1,0 +1,145 @@
+"""Shaped return of any recorded episode: replayed through a GAPL training run's reward stack.
+
+The paper's Table 1 "Reward" is GAPL's shaped reward ``w_env r_env + w_llm u_llm + w_gro u_gro``
+summed over an episode, for every method, including those that never saw it. That reward is not a
+property of the env: it needs a trained distiller, the running statistics of ``Nor(r_env)``, the
+weights and the LLM and grounder effects of every visited state. So a method's shaped return is
+defined **relative to one GAPL training run** (``recipes/gapl_ppo.py``'s ``checkpoint.pt``):
+
+1. the run's transformed env is rebuilt (:func:`gapl.pipeline.make_gapl_env_from_config`: the
+   same LLMEffectTransform, GrounderTransform, DistillerTransform and ShapedRewardTransform) with
+   its distiller and reward normalisation as saved, frozen (``env.eval()``: ``Nor(r_env)`` is not
+   updated by the replay);
+2. the episode is reset with its recorded env seed and its recorded actions are stepped;
+3. the replayed ego trajectory must match the recorded one (to ``tolerance`` metres): an episode
+   that does not replay (another env config, another highway-env version) is an error, never a
+   silently different number;
+4. the shaped return is the sum of the stack's ``reward`` (= the shaped reward) over the steps.
+
+Used by ``recipes/evaluate.py shaped_from=<checkpoint.pt>`` and ``recipes/paper_tables.py``
+(Table 1's shaped-return column). Definition and caveats: ``docs/metrics.md``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SHAPED_PRESETS = ("gapl", "wo_llm", "wo_sim")
+"""Training presets whose run has a shaped reward (``wo_distiller`` is plain PPO on the env reward)."""
+
+
+class ReplayMismatch(RuntimeError):
+    """A recorded episode did not replay to the same ego trajectory."""
+
+
+class ShapedReturnScorer:
+    """Sums a GAPL run's shaped reward over recorded episodes (module docstring).
+
+    Args:
+        checkpoint: a ``recipes/gapl_ppo.py`` ``checkpoint.pt`` of a preset in :data:`SHAPED_PRESETS`.
+        llm_config: overrides the run's ``llm`` config (e.g. another cache path); default: the run's.
+        tolerance: largest allowed distance [m] between a replayed and a recorded ego position.
+    """
+
+    def __init__(self, checkpoint: str | Path, llm_config: Any = None, tolerance: float = 1e-2):
+        import torch
+
+        from gapl.config import ConfigError
+        from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+        from gapl.pipeline import make_gapl_env_from_config
+        from gapl.utility import Distiller, RunningNorm
+
+        self.checkpoint = str(checkpoint)
+        if not Path(self.checkpoint).is_file():
+            raise FileNotFoundError(f"shaped_from={self.checkpoint!r} does not exist (a recipes/gapl_ppo.py checkpoint.pt)")
+        state = torch.load(self.checkpoint, map_location="cpu", weights_only=False)
+        if not isinstance(state, dict) or not {"config", "distiller", "reward_norm"} <= set(state):
+            raise ConfigError(f"shaped_from={self.checkpoint!r} is not a recipes/gapl_ppo.py checkpoint "
+                              "(needs 'config', 'distiller' and 'reward_norm')")
+        cfg = state["config"]
+        if cfg["preset"] not in SHAPED_PRESETS:
+            raise ConfigError(f"shaped_from={self.checkpoint!r} is a preset={cfg['preset']!r} run, which has no shaped "
+                              f"reward; allowed presets: {SHAPED_PRESETS}")
+        self.config = cfg
+        self.scenario = cfg["scenario"]
+        self.tolerance = float(tolerance)
+        distiller = Distiller(torch.zeros(4), torch.ones(4))
+        distiller.load_state_dict(state["distiller"])
+        reward_norm = RunningNorm()
+        reward_norm.load_state_dict(state["reward_norm"])
+        grounder = None
+        if cfg["preset"] in ("gapl", "wo_llm"):
+            grounder = Path(cfg["grounder"]["out"]) / "grounder.pt"
+            if not grounder.is_file():
+                raise FileNotFoundError(f"the run {self.checkpoint!r} used the grounder {str(grounder)!r}, "
+                                        "which does not exist any more")
+        self.evaluator = None
+        if cfg["preset"] in ("gapl", "wo_sim"):
+            self.evaluator = LLMEffectEvaluator(llm_config if llm_config is not None else LLMConfig(**cfg["llm"]))
+        self.env = make_gapl_env_from_config(cfg, grounder, distiller, reward_norm, self.evaluator, num_envs=1,
+                                             seed=None)
+        self.env.eval()
+
+    def describe(self) -> dict[str, Any]:
+        d = self.config["decision"]
+        return {"checkpoint": self.checkpoint, "preset": self.config["preset"], "scenario": self.scenario,
+                "train_seed": self.config.get("seed"), "weights": [d["w_llm"], d["w_gro"], d["w_env"]],
+                "alpha": d["alpha"], "utility_baseline": d["utility_baseline"],
+                "llm_backend": self.evaluator.config.backend if self.evaluator else None}
+
+    def score(self, env_seed: int, actions: list[int], trajectory: list[list[float]] | None = None) -> float:
+        """Shaped return of the episode that starts from ``env_seed`` and plays ``actions``.
+
+        ``trajectory`` (``[len(actions) + 1, 2]`` ego positions, as in ``episodes.jsonl``), when
+        given, is checked against the replay (:class:`ReplayMismatch`)."""
+        import torch
+        from torchrl.envs.utils import step_mdp
+
+        from gapl.transforms import ENV_REWARD_KEY
+
+        ref = np.asarray(trajectory, dtype=np.float64) if trajectory is not None else None
+        if ref is not None and len(ref) != len(actions) + 1:
+            raise ValueError(f"trajectory has {len(ref)} points; {len(actions)} actions need {len(actions) + 1}")
+        total = 0.0
+        with torch.no_grad():
+            td = self.env.reset(seed=int(env_seed))
+            self._check(ref, 0, td["ego_position"], env_seed)
+            for t, a in enumerate(actions):
+                if bool(td["done"].any()):
+                    raise ReplayMismatch(f"episode with env seed {env_seed} ended after {t} steps in the replay, "
+                                         f"{len(actions)} were recorded")
+                td["action"] = torch.as_tensor(int(a))
+                td = self.env.step(td)
+                nxt = td["next"]
+                self._check(ref, t + 1, nxt["ego_position"], env_seed)
+                total += float(nxt["reward"].sum())
+                assert ENV_REWARD_KEY in nxt.keys(True)  # the stack shaped this step's reward
+                td = step_mdp(td)
+        return total
+
+    def _check(self, ref, t: int, position, env_seed: int) -> None:
+        if ref is None:
+            return
+        err = float(np.abs(np.asarray(position, dtype=np.float64).reshape(-1)[:2] - ref[t]).max())
+        if err > self.tolerance:
+            raise ReplayMismatch(f"episode with env seed {env_seed} does not replay: ego position at step {t} is "
+                                 f"{err:.4f} m from the recorded one (tolerance {self.tolerance} m); the recording "
+                                 "used another env config or highway-env version")
+
+    def score_record(self, record: dict[str, Any]) -> float:
+        """:meth:`score` of one ``episodes.jsonl`` record (its scenario must be the run's)."""
+        from gapl.config import ConfigError
+
+        if record["scenario"] != self.scenario:
+            raise ConfigError(f"episode of scenario={record['scenario']!r} cannot be scored by the run "
+                              f"{self.checkpoint!r}, trained on scenario={self.scenario!r}")
+        return self.score(record["env_seed"], record["actions"], record.get("trajectory") or None)
+
+    def close(self) -> None:
+        if not self.env.is_closed:
+            self.env.close()
+        if self.evaluator is not None:
+            self.evaluator.close()
