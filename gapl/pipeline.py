@@ -44,6 +44,8 @@ def make_gapl_env(
     llm_config=None,
     alpha: float = 0.9,
     utility_baseline: str = "actions",
+    env_reward_norm: str = "running",
+    update_reward_norm: bool = True,
     weights: tuple[float, float, float] = (0.3, 0.6, 0.1),
     top_n: int = 5,
     horizon: int = 10,
@@ -80,7 +82,8 @@ def make_gapl_env(
     if preset != "wo_distiller":
         mode = {"gapl": "distill", "wo_llm": "gro_only", "wo_sim": "llm_only"}[preset]
         stages.append(DistillerTransform(distiller, alpha=alpha, reward_norm=reward_norm, mode=mode,
-                                         baseline=utility_baseline))
+                                         baseline=utility_baseline, env_reward_norm=env_reward_norm,
+                                         update_norm=update_reward_norm))
         stages.append(ShapedRewardTransform(w_llm=w_llm, w_gro=w_gro, w_env=w_env))
         sums = RewardSum(in_keys=["reward", ENV_REWARD_KEY], out_keys=["episode_reward", ("gapl", "episode_env_reward")])
     else:
@@ -94,15 +97,23 @@ def make_gapl_env(
     return TransformedEnv(base, Compose(*stages))
 
 
+LEGACY_ENV_REWARD_NORM = "none"
+"""``decision.env_reward_norm`` of a run whose config predates the key (2026-12-15): its ``Nor(r_env)``
+was never updated (the TransformedEnv eval-mode pitfall, :class:`gapl.transforms.DistillerTransform`),
+i.e. the identity."""
+
+
 def make_gapl_env_from_config(cfg: dict[str, Any], grounder_checkpoint, distiller, reward_norm, evaluator, *,
-                              num_envs: int, seed: int | None):
+                              num_envs: int, seed: int | None, update_reward_norm: bool = True):
     """:func:`make_gapl_env` from a ``recipes/gapl_ppo.py`` config (its ``decision``, ``warmup``, ``ppo`` and
-    ``env`` groups): the env of training, of the recipe's evaluation and of shaped-return replays."""
+    ``env`` groups): the env of training (``update_reward_norm=True``), of the recipe's evaluation and of
+    shaped-return replays (``False``: ``Nor(r_env)`` frozen)."""
     d = cfg["decision"]
     return make_gapl_env(
         cfg["scenario"], preset=cfg["preset"], num_envs=num_envs,
         grounder_checkpoint=str(grounder_checkpoint) if grounder_checkpoint else None,
         distiller=distiller, reward_norm=reward_norm, alpha=d["alpha"], utility_baseline=d["utility_baseline"],
+        env_reward_norm=d.get("env_reward_norm", LEGACY_ENV_REWARD_NORM), update_reward_norm=update_reward_norm,
         weights=(d["w_llm"], d["w_gro"], d["w_env"]),
         top_n=d["top_n"], horizon=cfg["warmup"]["horizon"], seq_len=cfg["ppo"]["seq_len"],
         vehicles_count=cfg["env"]["vehicles_count"], env_knobs=dict(cfg["env"]["knobs"]), seed=seed,

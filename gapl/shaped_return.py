@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from gapl.pipeline import LEGACY_ENV_REWARD_NORM
+
 SHAPED_PRESETS = ("gapl", "wo_llm", "wo_sim")
 """Training presets whose run has a shaped reward (``wo_distiller`` is plain PPO on the env reward)."""
 
@@ -80,7 +82,7 @@ class ShapedReturnScorer:
         if cfg["preset"] in ("gapl", "wo_sim"):
             self.evaluator = LLMEffectEvaluator(llm_config if llm_config is not None else LLMConfig(**cfg["llm"]))
         self.env = make_gapl_env_from_config(cfg, grounder, distiller, reward_norm, self.evaluator, num_envs=1,
-                                             seed=None)
+                                             seed=None, update_reward_norm=False)
         self.env.eval()
 
     def describe(self) -> dict[str, Any]:
@@ -88,6 +90,7 @@ class ShapedReturnScorer:
         return {"checkpoint": self.checkpoint, "preset": self.config["preset"], "scenario": self.scenario,
                 "train_seed": self.config.get("seed"), "weights": [d["w_llm"], d["w_gro"], d["w_env"]],
                 "alpha": d["alpha"], "utility_baseline": d["utility_baseline"],
+                "env_reward_norm": d.get("env_reward_norm", LEGACY_ENV_REWARD_NORM),
                 "llm_backend": self.evaluator.config.backend if self.evaluator else None}
 
     def score(self, env_seed: int, actions: list[int], trajectory: list[list[float]] | None = None) -> float:

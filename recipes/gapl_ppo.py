@@ -228,7 +228,8 @@ def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm):
         return [], None
     uses_llm = cfg["preset"] in ("gapl", "wo_sim")
     evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"])) if uses_llm else None
-    env = make_gapl_env_from_config(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=1, seed=10_000 + cfg["seed"])
+    env = make_gapl_env_from_config(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=1, seed=10_000 + cfg["seed"],
+                                    update_reward_norm=False)
     env.eval()
     episodes = []
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
@@ -254,6 +255,7 @@ def validate(cfg: dict):
     from gapl.grounder_train import TrainConfig
     from gapl.llm.evaluator import LLMConfig
     from gapl.pipeline import PRESETS, preset_weights
+    from gapl.transforms import DistillerTransform
     from gapl.utility import UTILITY_BASELINES
     from gapl.warmup import WarmupConfig
 
@@ -271,6 +273,7 @@ def validate(cfg: dict):
     d = cfg["decision"]
     check_float("decision.alpha", d["alpha"], min_value=0.0, max_value=1.0)
     check_choice("decision.utility_baseline", d["utility_baseline"], UTILITY_BASELINES)
+    check_choice("decision.env_reward_norm", d["env_reward_norm"], DistillerTransform.ENV_REWARD_NORMS)
     for key in ("w_llm", "w_gro", "w_env"):
         check_float(f"decision.{key}", d[key], min_value=0.0, max_value=1.0)
     preset_weights(cfg["preset"], d["w_llm"], d["w_gro"], d["w_env"])

@@ -494,20 +494,29 @@ def check_existing(cells: dict[str, Cell], keys: list[str]) -> None:
         if path.exists():
             old = json.loads(path.read_text())["config"]
             new = json.loads(json.dumps(cells[k].config))
+            if cells[k].kind == "artifact":  # a warm-up set and a grounder: only these fields make them
+                old, new = ({f: c.get(f) for f in ARTIFACT_FIELDS} for c in (old, new))
             diff = sorted(_diff_keys(old, new))
             if diff:
                 raise ConfigError(f"{cells[k].dir} holds cell {k} made with another config (fields {diff} differ); "
                                   "use another runs= directory or delete that cell directory")
 
 
+ARTIFACT_FIELDS = ("scenario", "env", "warmup", "grounder")
+"""The recipe config fields an artifact cell (warm-up + grounder stages) depends on."""
+LEGACY_VALUES = {"decision.env_reward_norm": "none"}
+"""Options added to the recipes since cells were first made: a cell config without the key ran as
+this value (``gapl.pipeline.LEGACY_ENV_REWARD_NORM``). Other added keys count as null."""
+
+
 def _diff_keys(a, b, prefix=""):
-    """Fields whose values differ. A key that only one side has and whose value is null there (an
-    option added since, left off) is no difference: the job it describes is the same."""
+    """Fields whose values differ. A key that only one side has is read on the other side as its
+    :data:`LEGACY_VALUES` entry, else null: a cell made before an option existed is the same job as
+    one that sets the option to what those cells did."""
     if isinstance(a, dict) and isinstance(b, dict):
         for k in set(a) | set(b):
-            if (k in a) != (k in b) and (a.get(k) if k in a else b.get(k)) is None:
-                continue
-            yield from _diff_keys(a.get(k), b.get(k), f"{prefix}{k}.")
+            legacy = LEGACY_VALUES.get(f"{prefix}{k}")
+            yield from _diff_keys(a.get(k, legacy), b.get(k, legacy), f"{prefix}{k}.")
     elif a != b:
         yield prefix.rstrip(".")
 

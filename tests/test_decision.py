@@ -112,7 +112,7 @@ def test_full_stack_specs_and_shaped_reward_formula(stack):
     check_env_specs(env)
     dt = env.transform[2]
     dt.reward_norm.update(torch.tensor([0.2, 0.8, 0.5]))
-    env.transform.eval()  # freeze Nor(r_env) so the formula can be recomputed exactly
+    dt.update_norm = False  # freeze Nor(r_env) so the formula can be recomputed exactly
     td = env.rollout(6, break_when_any_done=False)
     a = td["action"]
     rows = torch.arange(len(a))
@@ -130,3 +130,41 @@ def test_full_stack_specs_and_shaped_reward_formula(stack):
     torch.testing.assert_close(td["next", "reward"].squeeze(-1), 0.1 * r_env + 0.3 * u_llm + 0.6 * u_gro,
                                rtol=1e-4, atol=1e-5)
     assert torch.isfinite(td["next", "reward"]).all()
+
+
+def test_reward_norm_is_updated_in_a_transformed_env_unless_frozen(stack):
+    """TorchRL's TransformedEnv puts its transforms in eval mode when built; Nor(r_env) must still
+    learn its statistics from the collected steps (it did not before 2026-12-15), and stay fixed when frozen."""
+    env, _, _ = stack
+    dt = env.transform[2]
+    dt.reward_norm.load_state_dict(RunningNorm().state_dict())
+    dt.update_norm, dt.env_reward_norm = True, "running"
+    assert not dt.training  # the pitfall: the module flag says eval, updates happen anyway
+    td = env.rollout(5, break_when_any_done=False)
+    r_env = td["next", *ENV_REWARD_KEY].reshape(-1).double()
+    assert float(dt.reward_norm.count) == 5
+    torch.testing.assert_close(dt.reward_norm.mean, r_env.mean())
+    torch.testing.assert_close(dt.reward_norm.std, r_env.std().clamp_min(1e-3))
+    dt.update_norm = False
+    env.rollout(3, break_when_any_done=False)
+    assert float(dt.reward_norm.count) == 5
+
+
+def test_env_reward_norm_none_uses_the_raw_env_reward(stack):
+    env, distiller, baseline = stack
+    dt = env.transform[2]
+    dt.reward_norm.update(torch.tensor([0.2, 0.8, 0.5]))
+    dt.env_reward_norm = "none"
+    try:
+        td = env.rollout(4, break_when_any_done=False)
+    finally:
+        dt.env_reward_norm = "running"
+    a, rows = td["action"], torch.arange(td.shape[0])
+    psi_gro = psi(td[GRO_EFFECTS_KEY], distiller.mean, distiller.std)
+    if baseline == "actions":
+        psi_gro = psi_gro - psi_gro.mean(-1, keepdim=True)
+    r_env = td["next", *ENV_REWARD_KEY].squeeze(-1)
+    torch.testing.assert_close(td["next", *U_GRO_KEY].squeeze(-1), 0.9 * psi_gro[rows, a] + 0.1 * r_env,
+                               rtol=1e-4, atol=1e-5)
+    with pytest.raises(ConfigError, match="env_reward_norm='z'"):
+        DistillerTransform(distiller, env_reward_norm="z")

@@ -29,6 +29,7 @@ def test_tiny_run_writes_summary_then_resumes(tmp_path):
     assert summary["llm_calls_per_step_train"] > 0
     state = torch.load(out / "checkpoint.pt", weights_only=False)
     assert state["frames"] == 64 and state["batch"] == 2
+    assert float(state["reward_norm"]["count"]) == 64  # Nor(r_env) learnt from every collected step
     history = json.loads((out / "history.json").read_text())
     assert [h["frames"] for h in history] == [32, 64]
     # resume with a larger budget: continues from frame 64, does not start over

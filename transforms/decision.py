@@ -49,13 +49,21 @@ class DistillerTransform(Transform):
     Args:
         distiller: a :class:`gapl.utility.Distiller` (trained jointly with PPO; used here without grad).
         alpha: distiller weight (paper 0.9).
-        reward_norm: a :class:`gapl.utility.RunningNorm` for ``Nor(r_env)`` (updated while collecting).
+        reward_norm: a :class:`gapl.utility.RunningNorm` for ``Nor(r_env)``.
+        env_reward_norm: ``"running"``: ``Nor(r_env)`` standardises with ``reward_norm``'s running
+            statistics; ``"none"``: the raw ``r_env`` (what every run made before 2026-12-15 got,
+            because of the pitfall below).
+        update_norm: update ``reward_norm`` with every step's env reward (training); ``False``
+            freezes it (evaluation, shaped-return replays). An explicit switch, not ``self.training``:
+            TorchRL's ``TransformedEnv`` puts its transforms in eval mode when it is built, so a
+            ``training`` test is silently never true in a collector.
     """
 
     MODES = ("distill", "llm_only", "gro_only")
+    ENV_REWARD_NORMS = ("running", "none")
 
     def __init__(self, distiller, alpha: float = 0.9, reward_norm=None, weights=None, mode: str = "distill",
-                 baseline: str = "actions"):
+                 baseline: str = "actions", env_reward_norm: str = "running", update_norm: bool = True):
         from gapl.config import check_choice, check_float
         from gapl.utility import UTILITY_BASELINES, UTILITY_WEIGHTS, RunningNorm
 
@@ -65,6 +73,8 @@ class DistillerTransform(Transform):
         # gro_only ("w/o LLM"): no LLM, u_llm = u_gro
         self.mode = check_choice("mode", mode, self.MODES)
         self.baseline = check_choice("baseline", baseline, UTILITY_BASELINES)
+        self.env_reward_norm = check_choice("env_reward_norm", env_reward_norm, self.ENV_REWARD_NORMS)
+        self.update_norm = check_choice("update_norm", update_norm, (True, False))
         self.distiller = distiller
         self.reward_norm = reward_norm if reward_norm is not None else RunningNorm()
         self.weights = tuple(weights) if weights is not None else UTILITY_WEIGHTS
@@ -76,9 +86,12 @@ class DistillerTransform(Transform):
 
         action = tensordict.get("action")
         reward = next_tensordict.get("reward")  # [..., 1]
-        if self.training:
-            self.reward_norm.update(reward)
-        nr = self.reward_norm(reward).squeeze(-1)
+        if self.env_reward_norm == "none":
+            nr = reward.squeeze(-1)
+        else:
+            if self.update_norm:
+                self.reward_norm.update(reward)
+            nr = self.reward_norm(reward).squeeze(-1)
         mean, std = self.distiller.mean, self.distiller.std
         if self.mode != "llm_only":
             psi_gro = psi(tensordict.get(GRO_EFFECTS_KEY), mean, std, self.weights)  # [..., 5]
