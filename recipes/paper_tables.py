@@ -498,8 +498,11 @@ def check_existing(cells: dict[str, Cell], keys: list[str]) -> None:
                 old, new = ({f: c.get(f) for f in ARTIFACT_FIELDS} for c in (old, new))
             diff = sorted(_diff_keys(old, new))
             if diff:
+                legacy = [f for f in diff if f in LEGACY_VALUES]
+                hint = "".join(f"; it was made before {f} existed, i.e. with {f}={LEGACY_VALUES[f]}: to reuse it add "
+                               f"+budgets.<budget>.train_overrides.{f}={LEGACY_VALUES[f]}" for f in legacy)
                 raise ConfigError(f"{cells[k].dir} holds cell {k} made with another config (fields {diff} differ); "
-                                  "use another runs= directory or delete that cell directory")
+                                  f"use another runs= directory or delete that cell directory{hint}")
 
 
 ARTIFACT_FIELDS = ("scenario", "env", "warmup", "grounder")

@@ -138,6 +138,30 @@ def test_a_cell_made_with_another_config_is_refused(tmp_path):
     (ev.dir / "cell.json").write_text(json.dumps({"config": old}))
     with pytest.raises(ConfigError, match=r"fields \['shaped_from'\] differ"):
         pt.check_existing(cells, keys)
+    old["shaped_from"] = None
+    (ev.dir / "cell.json").write_text(json.dumps({"config": old}))
+
+
+def test_a_training_cell_from_before_env_reward_norm_is_reused_only_as_none(tmp_path):
+    """Cells made before decision.env_reward_norm existed trained with the raw r_env (docs/decision.md)."""
+    pt = recipe()
+    cells, tables = pt.make_plan(config(tmp_path))
+    keys = pt.needed(cells, tables, ["table1"])
+    train = next(cells[k] for k in keys if cells[k].kind == "train")
+    art = next(cells[k] for k in keys if cells[k].kind == "artifact")
+    for c in (train, art):
+        old = json.loads(json.dumps(c.config))
+        assert old["decision"].pop("env_reward_norm") == "running"  # today's default
+        c.dir.mkdir(parents=True)
+        (c.dir / "cell.json").write_text(json.dumps({"config": old}))
+    # only the training cell is refused (an artifact depends on its warm-up and grounder fields only)
+    with pytest.raises(ConfigError, match=r"train/merge/gapl.*\['decision.env_reward_norm'\] differ.*"
+                                          r"train_overrides.decision.env_reward_norm=none"):
+        pt.check_existing(cells, keys)
+    cells, tables = pt.make_plan(config(tmp_path, train_overrides={"ppo": {"minibatch": 16, "epochs": 1, "d_model": 16},
+                                                                   "decision": {"env_reward_norm": "none"}}))
+    assert cells[train.key].config["decision"]["env_reward_norm"] == "none"
+    pt.check_existing(cells, keys)
 
 
 def test_warmup_chunks_are_reused_only_for_the_same_identity(tmp_path):
