@@ -43,19 +43,22 @@ def main() -> None:
     ap.add_argument("--rollouts", type=int, default=6)
     ap.add_argument("--vehicles", type=int, default=10)
     ap.add_argument("--reference", default=None, help="K = 1 warm-up set (default: the small budget's)")
-    ap.add_argument("--grounder", default=None, help="grounder.pt trained on --reference (default: the small budget's)")
+    ap.add_argument("--grounder", nargs="+", default=None,
+                    help="grounder.pt files trained on --reference (default: the small budget's)")
+    ap.add_argument("--data", default=None, help="keep the K-rollout warm-up set here (reused when it exists)")
     args = ap.parse_args()
     ref_dir = args.reference or f"artifacts/paper/warmup/{args.scenario}-n{args.vehicles}-L10-w2400"
-    g_path = args.grounder or f"artifacts/paper/grounder/{args.scenario}-n{args.vehicles}-L10-w2400-e60p10/grounder.pt"
+    g_paths = args.grounder or [f"artifacts/paper/grounder/{args.scenario}-n{args.vehicles}-L10-w2400-e60p10/grounder.pt"]
     ref, _ = load_warmup(ref_dir)
     flat = torch.as_tensor(ref["effects"].numpy()).reshape(-1, 4)
     mean, std = flat.mean(0), flat.std(0).clamp_min(1e-6)
 
-    with tempfile.TemporaryDirectory() as d:
+    with tempfile.TemporaryDirectory() as tmp:
+        d = args.data or tmp
         cfg = WarmupConfig(scenario=args.scenario, samples=args.samples, horizon=10, num_rollouts=args.rollouts,
                            vehicles_count=args.vehicles, workers=2, seed=0, out=d)
         t0 = time.time()
-        generate_warmup(cfg, progress=False)
+        generate_warmup(cfg, progress=False)  # resumes (a no-op when --data holds the finished set)
         wall = time.time() - t0
         data, _ = load_warmup(d)
         data = data.clone()
@@ -75,29 +78,34 @@ def main() -> None:
     ii = torch.tensor([p[0] for p in pairs], dtype=torch.long)
     jj = torch.tensor([p[1] for p in pairs], dtype=torch.long)
     best_1 = psi(torch.as_tensor(ref["effects"].numpy())[jj], mean, std).argmax(-1)
-    model, _ = load_grounder(g_path, scenario=args.scenario, n_vehicles=args.vehicles)
-    with torch.no_grad():
-        best_g = psi(predict(model, torch.as_tensor(data["observation"].numpy())), mean, std).argmax(-1)
+    best_g = []
+    for g_path in g_paths:
+        model, _ = load_grounder(g_path, scenario=args.scenario, n_vehicles=args.vehicles)
+        with torch.no_grad():
+            best_g.append(psi(predict(model, torch.as_tensor(data["observation"].numpy())), mean, std).argmax(-1))
 
     n = len(best_k)
     print(f"{args.scenario}: {n} states, K = {args.rollouts} rollouts per action, L = 10 "
           f"(generated in {wall:.0f} s on 2 workers); {len(pairs)} states matched in {ref_dir} (K = 1)")
     print()
-    print(f"| action | psi-best, K = {args.rollouts} | psi-best, K = 1 (same states) | psi-best by the grounder |"
-          " mean crash prob., K rollouts |")
-    print("|:---|---:|---:|---:|---:|")
+    print("grounders: " + "; ".join(f"g{i + 1} = {p}" for i, p in enumerate(g_paths)))
+    print()
+    print(f"| action | psi-best, K = {args.rollouts} | psi-best, K = 1 (same states) | "
+          + " | ".join(f"psi-best by g{i + 1}" for i in range(len(g_paths))) + " | mean crash prob., K rollouts |")
+    print("|:---|---:|---:|" + "---:|" * len(g_paths) + "---:|")
     for a, name in enumerate(ACTION_NAMES):
         share_k = float((best_k == a).float().mean())
         share_1 = float((best_1 == a).float().mean()) if len(pairs) else float("nan")
-        share_g = float((best_g == a).float().mean())
+        share_g = " | ".join(f"{100 * float((b == a).float().mean()):.1f} %" for b in best_g)
         crash = float(eff_k[:, a, 1].mean())
-        print(f"| {name} | {100 * share_k:.1f} % | {100 * share_1:.1f} % | {100 * share_g:.1f} % | {crash:.3f} |")
+        print(f"| {name} | {100 * share_k:.1f} % | {100 * share_1:.1f} % | {share_g} | {crash:.3f} |")
     print()
     if len(pairs):
         agree_1 = float((best_1 == best_k[ii]).float().mean())
         print(f"K = 1 argmax = K = {args.rollouts} argmax on {100 * agree_1:.1f} % of the matched states")
-    print(f"grounder argmax = K = {args.rollouts} argmax on {100 * float((best_g == best_k).float().mean()):.1f} % "
-          "of the states")
+    for i, b in enumerate(best_g):
+        print(f"g{i + 1} argmax = K = {args.rollouts} argmax on {100 * float((b == best_k).float().mean()):.1f} % "
+              "of the states")
     print(f"psi margin best - second best (K = {args.rollouts}): median {np.median(margin):.2f}, "
           f"10th percentile {np.percentile(margin, 10):.2f}, 90th {np.percentile(margin, 90):.2f}")
 

@@ -1124,7 +1124,8 @@ def write_report(cfg, cells, tables, selected, run_info, out: Path) -> dict[str,
           "* every number: mean ± sample std (ddof 1) over seeds; a seed's value is the mean over its "
           f"{b['eval_episodes']} evaluation episodes (`recipes/evaluate.py`, deterministic, the same episodes for "
           "every method). CR in % of episodes; ADE/FDE against the route-centreline target (`docs/metrics.md`); "
-          "Reward = highway-env's env return (the paper's Reward is its shaped reward). Bold: best in the row.",
+          "Reward = highway-env's env return; Table 1's shaped return is the paper's Reward, under the same-seed GAPL "
+          "run's reward (`docs/metrics.md`). Bold: best in the row.",
           "", "## What this budget shrinks", "", budget_table(cfg), ""]
     results: dict[str, Any] = {"budget": cfg["budget"], "command": run_info["command"], "llm_backend": backend,
                                "machine": machine(), "date": run_info["date"], "run": run_info,

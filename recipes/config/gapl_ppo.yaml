@@ -18,8 +18,8 @@ warmup:
   out: artifacts/warmup/${scenario}-n${env.vehicles_count}
 grounder:
   out: artifacts/grounder/${scenario}-n${env.vehicles_count}
-  max_epochs: 60
-  patience: 10
+  max_epochs: 300          # the paper's (Appendix A); 60 left the grounder near the per-action mean (docs/grounder.md)
+  patience: 20             # early stopping on the validation loss [epochs]
   lr: 1.0e-4
 llm:
   model: gapl-rules/v1     # any litellm model string; gapl-rules/v1 is rule-based, not a language model

@@ -43,7 +43,7 @@ estimate:
   episode_steps: {highway: 30, merge: 20, roundabout: 11, intersection: 13}         # full episodes
   score_steps_per_s: 10    # shaped-return replay (recipes/shaped_return.py): LLM + grounder + env, one core
   cell_start_s: 10         # process start, imports, env construction
-  grounder_s: 20
+  grounder_s: 45
   parallel_speedup: 1.5    # wall-time gain of workers=2 over workers=1
 budgets:
   tiny:                    # tests: 1 scenario, 1 seed, 64 frames, 1 short episode per evaluation, 10 cells
@@ -74,7 +74,7 @@ budgets:
     eval_max_steps: null
     warmup_samples: 2400   # the paper's sizes / 10
     vehicles_count: 10
-    grounder: {max_epochs: 60, patience: 10}
+    grounder: {max_epochs: 300, patience: 20}  # was 60 / 10 until 2026-12-15 (docs/grounder.md)
     train_overrides: {}
     table1: {scenarios: [highway, merge, roundabout, intersection],
              methods: [gapl, ppo, idm_mobil, random, saycan, reflexion, rollout, world_model]}
