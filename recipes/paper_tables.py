@@ -1102,7 +1102,8 @@ WHY_TEMPLATE = (
     "language model, unless `llm.model` names one), the training budget ({frames} PPO frames, {seeds} seeds, "
     "{episodes} evaluation episodes per seed), the target trajectory that ADE/FDE measure (ours: the route "
     "centreline at the scenario's reference speed, `docs/metrics.md`; the paper does not define its own), "
-    "the Reward column (ours: env return; the paper's: the shaped reward) and the baselines, which are "
+    "the Reward row (ours: env return; the paper's Reward is its shaped reward, our shaped-return row, "
+    "scored under our GAPL runs' reward) and the baselines, which are "
     "re-implementations (`docs/baselines.md`). Which of these explains a disagreement is read from the "
     "episodes themselves (the actions each policy takes) and written up by hand in `docs/paper_tables.md`.")
 

@@ -41,10 +41,10 @@ estimate:
   warmup_samples_per_s: {highway: 18, merge: 40, roundabout: 12, intersection: 7.9} # L = 10, 2 workers
   env_steps_per_s: {highway: 45, merge: 70, roundabout: 38, intersection: 25}       # one core
   episode_steps: {highway: 30, merge: 20, roundabout: 11, intersection: 13}         # full episodes
-  score_steps_per_s: 10    # shaped-return replay (recipes/shaped_return.py): LLM + grounder + env, one core
+  score_steps_per_s: 25    # shaped-return replay (recipes/shaped_return.py): measured 11 s per small-budget cell
   cell_start_s: 10         # process start, imports, env construction
   grounder_s: 45
-  parallel_speedup: 1.5    # wall-time gain of workers=2 over workers=1
+  parallel_speedup: 1.4    # wall-time gain of workers=2 over workers=1 (measured 1.27-1.47x, docs/paper_tables.md)
 budgets:
   tiny:                    # tests: 1 scenario, 1 seed, 64 frames, 1 short episode per evaluation, 10 cells
     seeds: [0]
@@ -64,7 +64,7 @@ budgets:
     fig3: {scenarios: [merge], lengths: [10]}
     appf: {scenarios: [merge], configs: [blue]}
     table4: {scenarios: [merge]}
-  small:                   # fits in ~2 hours on this 2-core machine (estimate: docs/paper_tables.md)
+  small:                   # meant to fit in ~2 hours here; it does not (measured: docs/paper_tables.md)
     seeds: [0, 1]          # Tables 1, 2 (and 4)
     sensitivity_seeds: [0] # Table 3, Fig. 3, Appendix F: one seed (no std) to fit in 2 hours
     frames: 4096
