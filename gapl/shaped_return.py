@@ -8,8 +8,8 @@ defined **relative to one GAPL training run** (``recipes/gapl_ppo.py``'s ``check
 
 1. the run's transformed env is rebuilt (:func:`gapl.pipeline.make_gapl_env_from_config`: the
    same LLMEffectTransform, GrounderTransform, DistillerTransform and ShapedRewardTransform) with
-   its distiller and reward normalisation as saved, frozen (``env.eval()``: ``Nor(r_env)`` is not
-   updated by the replay);
+   its distiller and reward normalisation as saved, frozen (``update_reward_norm=False``:
+   ``Nor(r_env)`` is not updated by the replay);
 2. the episode is reset with its recorded env seed and its recorded actions are stepped;
 3. the replayed ego trajectory must match the recorded one (to ``tolerance`` metres): an episode
    that does not replay (another env config, another highway-env version) is an error, never a
@@ -83,7 +83,6 @@ class ShapedReturnScorer:
             self.evaluator = LLMEffectEvaluator(llm_config if llm_config is not None else LLMConfig(**cfg["llm"]))
         self.env = make_gapl_env_from_config(cfg, grounder, distiller, reward_norm, self.evaluator, num_envs=1,
                                              seed=None, update_reward_norm=False)
-        self.env.eval()
 
     def describe(self) -> dict[str, Any]:
         d = self.config["decision"]
@@ -101,8 +100,6 @@ class ShapedReturnScorer:
         import torch
         from torchrl.envs.utils import step_mdp
 
-        from gapl.transforms import ENV_REWARD_KEY
-
         ref = np.asarray(trajectory, dtype=np.float64) if trajectory is not None else None
         if ref is not None and len(ref) != len(actions) + 1:
             raise ValueError(f"trajectory has {len(ref)} points; {len(actions)} actions need {len(actions) + 1}")
@@ -118,8 +115,7 @@ class ShapedReturnScorer:
                 td = self.env.step(td)
                 nxt = td["next"]
                 self._check(ref, t + 1, nxt["ego_position"], env_seed)
-                total += float(nxt["reward"].sum())
-                assert ENV_REWARD_KEY in nxt.keys(True)  # the stack shaped this step's reward
+                total += float(nxt["reward"].sum())  # the ShapedRewardTransform's output (SHAPED_PRESETS)
                 td = step_mdp(td)
         return total
 

@@ -40,6 +40,8 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from gapl.pipeline import LEGACY_ENV_REWARD_NORM
+
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 warnings.filterwarnings("ignore", category=FutureWarning)
 
@@ -317,6 +319,10 @@ class PlanBuilder:
         o.update(flatten(b["train_overrides"]))
         return o
 
+    def _eval_steps(self, scenario: str) -> int:
+        """Decision steps of one evaluation cell (for the time estimate)."""
+        return self.b["eval_episodes"] * min(self.est["episode_steps"][scenario], self.b["eval_max_steps"] or 10**9)
+
     def _add(self, cell: Cell) -> Cell:
         old = self.cells.get(cell.key)
         if old is None:
@@ -383,7 +389,7 @@ class PlanBuilder:
             deps = (train.key,)
         elif planner in NEEDS_GROUNDER:
             deps = (art.key,)
-        steps = b["eval_episodes"] * min(self.est["episode_steps"][scenario], b["eval_max_steps"] or 10**9)
+        steps = self._eval_steps(scenario)
         per_step = 1.0 / self.est["env_steps_per_s"][scenario]
         if planner == "rollout":
             per_step *= 1 + 3 * horizon  # top_k = 3 candidates simulated for L steps each
@@ -402,7 +408,7 @@ class PlanBuilder:
         o = {"episodes": str(evaluation.dir / "episodes.jsonl"), "checkpoint": str(gapl_run.dir / "checkpoint.pt"),
              "out": str(out), "progress": False}
         scenario = evaluation.meta["scenario"]
-        steps = self.b["eval_episodes"] * min(self.est["episode_steps"][scenario], self.b["eval_max_steps"] or 10**9)
+        steps = self._eval_steps(scenario)
         cell = Cell(key, "score", out, "shaped_return", o, compose("shaped_return", o),
                     deps=(evaluation.key, gapl_run.key),
                     meta={"scenario": scenario, "planner": evaluation.meta["planner"], "seed": evaluation.meta["seed"],
@@ -507,9 +513,9 @@ def check_existing(cells: dict[str, Cell], keys: list[str]) -> None:
 
 ARTIFACT_FIELDS = ("scenario", "env", "warmup", "grounder")
 """The recipe config fields an artifact cell (warm-up + grounder stages) depends on."""
-LEGACY_VALUES = {"decision.env_reward_norm": "none"}
+LEGACY_VALUES = {"decision.env_reward_norm": LEGACY_ENV_REWARD_NORM}
 """Options added to the recipes since cells were first made: a cell config without the key ran as
-this value (``gapl.pipeline.LEGACY_ENV_REWARD_NORM``). Other added keys count as null."""
+this value. Other added keys count as null."""
 
 
 def _diff_keys(a, b, prefix=""):

@@ -90,7 +90,6 @@ def run(cfg: dict[str, Any]) -> dict[str, Any]:
     rows = sorted(records, key=lambda r: (r["seed"], r["episode"]))
     atomic_write_bytes(out / "episodes.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows).encode())
     summary = summarize(rows)
-    summary["shaped_from"] = provenance
     summary["provenance"] = {"shaped_from": provenance, "recorded_by": records[0].get("planner")}
     summary["wall_s"] = round(time.time() - t0, 1)
     summary["steps_replayed"] = steps
