@@ -74,7 +74,7 @@ def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
     for c in cells.values():
         if c.kind == "train":
             assert any(cells[d].kind == "artifact" for d in c.deps)
-            assert c.config["ppo"]["total_frames"] == 4096 and c.config["resume"] is True
+            assert c.config["ppo"]["total_frames"] == 2048 and c.config["resume"] is True
         if c.kind == "eval" and c.meta["train"]:
             assert c.deps == (c.meta["train"],) and c.config["checkpoint"].endswith("checkpoint.pt")
     keys = pt.needed(cells, tables, list(pt.TABLES))
@@ -93,8 +93,8 @@ def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
     assert est["to_run"] == len(keys) == len(cells)
     assert est["serial_s"] == pytest.approx(sum(est[f"{k}_s"] for k in ("artifact", "train", "eval", "score")))
     assert est["wall_s"] == pytest.approx(est["serial_s"] / cfg["estimate"]["parallel_speedup"])
-    # the 2-hour goal: the model now says ~2.1 h and the measured run took longer (docs/paper_tables.md)
-    assert est["wall_s"] < 2.5 * 3600, est
+    # the 2-hour goal: the model says ~1.5 h; the measured run is in docs/paper_tables.md
+    assert est["wall_s"] < 1.75 * 3600, est
     # only Table 4: Table 1's evaluations of its scenarios and what they need, nothing else
     t4 = pt.needed(cells, tables, ["table4"])
     assert all(cells[k].meta["scenario"] in ("roundabout", "intersection") for k in t4)

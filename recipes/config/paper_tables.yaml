@@ -64,10 +64,10 @@ budgets:
     fig3: {scenarios: [merge], lengths: [10]}
     appf: {scenarios: [merge], configs: [blue]}
     table4: {scenarios: [merge]}
-  small:                   # meant to fit in ~2 hours here; it does not (measured: docs/paper_tables.md)
+  small:                   # fits in 2 hours here (measured: docs/paper_tables.md)
     seeds: [0, 1]          # Tables 1, 2 (and 4)
     sensitivity_seeds: [0] # Table 3, Fig. 3, Appendix F: one seed (no std) to fit in 2 hours
-    frames: 4096
+    frames: 2048           # 8 PPO iterations of 256 frames (was 4096 until 2026-12-15: ~2.4 h)
     frames_per_batch: 256
     num_envs: 4            # paper, Appendix A
     eval_episodes: 8
@@ -80,7 +80,7 @@ budgets:
              methods: [gapl, ppo, idm_mobil, random, saycan, reflexion, rollout, world_model]}
     table2: {scenarios: [highway], presets: [wo_llm, wo_sim, wo_distiller, gapl]}
     table3: {scenario: intersection, sizes: [0, 800, 1200, 1800, 2400], paper_sizes: [0, 8000, 12000, 18000, 24000]}
-    fig3: {scenarios: [highway], lengths: [8, 10, 12, 14, 16]}
+    fig3: {scenarios: [highway], lengths: [8, 10, 12, 16]}   # Appendix A's L
     appf: {scenarios: [highway], configs: [red, green, yellow, blue]}
     table4: {scenarios: [roundabout, intersection]}
   paper:                   # Appendix A sizes; days on this CPU
@@ -100,7 +100,7 @@ budgets:
     table2: {scenarios: [highway, merge, roundabout, intersection], presets: [wo_llm, wo_sim, wo_distiller, gapl]}
     table3: {scenario: intersection, sizes: [0, 8000, 12000, 18000, 24000],
              paper_sizes: [0, 8000, 12000, 18000, 24000]}
-    fig3: {scenarios: [highway, merge, roundabout, intersection], lengths: [8, 10, 12, 14, 16]}
+    fig3: {scenarios: [highway, merge, roundabout, intersection], lengths: [8, 10, 12, 16]}  # Appendix A
     appf: {scenarios: [highway, merge, roundabout, intersection], configs: [red, green, yellow, blue]}
     table4: {scenarios: [roundabout, intersection]}
 
