@@ -83,7 +83,7 @@ budgets:
     fig3: {scenarios: [highway], lengths: [8, 10, 12, 16]}   # Appendix A's L
     appf: {scenarios: [highway], configs: [red, green, yellow, blue]}
     table4: {scenarios: [roundabout, intersection]}
-  paper:                   # Appendix A sizes; days on this CPU
+  paper:                   # Appendix A sizes; 729 cells, ~15 days wall here by the estimate
     seeds: [0, 1, 2, 3, 4]
     sensitivity_seeds: [0, 1, 2, 3, 4]
     frames: 200000
