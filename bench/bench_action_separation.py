@@ -2,7 +2,7 @@
 
     python bench/bench_action_separation.py [--scenario highway] [--samples 600] [--rollouts 6]
         [--reference artifacts/paper/warmup/highway-n10-L10-w2400]
-        [--grounder artifacts/paper/grounder/highway-n10-L10-w2400-e60p10/grounder.pt]
+        [--grounder artifacts/paper/grounder/highway-n10-L10-w2400-e300p20/grounder.pt ...]
 
 Question (docs/paper_tables.md): the small-budget GAPL policies pick one action everywhere, the
 action the grounder's psi ranks first in every warm-up state. Is that the grounder smoothing over
@@ -48,7 +48,7 @@ def main() -> None:
     ap.add_argument("--data", default=None, help="keep the K-rollout warm-up set here (reused when it exists)")
     args = ap.parse_args()
     ref_dir = args.reference or f"artifacts/paper/warmup/{args.scenario}-n{args.vehicles}-L10-w2400"
-    g_paths = args.grounder or [f"artifacts/paper/grounder/{args.scenario}-n{args.vehicles}-L10-w2400-e60p10/grounder.pt"]
+    g_paths = args.grounder or [f"artifacts/paper/grounder/{args.scenario}-n{args.vehicles}-L10-w2400-e300p20/grounder.pt"]
     ref, _ = load_warmup(ref_dir)
     flat = torch.as_tensor(ref["effects"].numpy()).reshape(-1, 4)
     mean, std = flat.mean(0), flat.std(0).clamp_min(1e-6)

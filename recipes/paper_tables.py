@@ -1159,7 +1159,8 @@ def write_report(cfg, cells, tables, selected, run_info, out: Path) -> dict[str,
                    "Shaped return: every method's evaluation episodes replayed through the GAPL run of the same "
                    "scenario and seed (its LLM, grounder, frozen distiller and Nor(r_env), weights (w_llm, w_gro, "
                    "w_env)) and its shaped reward summed (`recipes/shaped_return.py`, `docs/metrics.md`). It is the "
-                   "quantity GAPL's policy was trained to maximise, so it favours GAPL (as far as a short run got near that maximum). "
+                   "quantity GAPL's policy was trained to maximise, so it favours GAPL (as far as a short run got "
+                   "near that maximum). "
                    f"{sum(cells[k].done for k in scores)} of {len(scores)} score cells finished.", ""]
         if t == "table3":
             md += ["Size 0 has no grounder, so it is the `wo_sim` preset (the utility psi on the LLM's effects); "

@@ -66,8 +66,8 @@ budgets:
     table4: {scenarios: [merge]}
   small:                   # fits in 2 hours here (measured: docs/paper_tables.md)
     seeds: [0, 1]          # Tables 1, 2 (and 4)
-    sensitivity_seeds: [0] # Table 3, Fig. 3, Appendix F: one seed (no std) to fit in 2 hours
-    frames: 2048           # 8 PPO iterations of 256 frames (was 4096 until 2026-12-15: ~2.4 h)
+    sensitivity_seeds: [0] # Table 3, Fig. 3, Appendix F: one seed (no std); [0, 1] adds ~14 min (estimate)
+    frames: 2048           # 8 PPO iterations of 256 frames (4096 until 2026-12-15: over 2 h)
     frames_per_batch: 256
     num_envs: 4            # paper, Appendix A
     eval_episodes: 8
