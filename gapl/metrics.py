@@ -125,6 +125,7 @@ class RouteReference:
     s0: float  # [m] ego's initial longitudinal coordinate on lanes[0]
     speed: float  # [m/s] v*
     dt: float  # [s] one decision step
+    destination: tuple | None = None  # last road (from, to) of the ego's planned route at reset; None without one
 
     def point(self, s: float) -> np.ndarray:
         """Centreline point at arc length ``s`` along the chain (``s = s0`` is the ego's start)."""
@@ -139,6 +140,34 @@ class RouteReference:
         end = np.asarray(last.position(last.length, 0.0), dtype=np.float64)
         h = float(last.heading_at(last.length))
         return end + (start + s - last.length) * np.array([math.cos(h), math.sin(h)])
+
+    def arc_lengths(self, positions: Any) -> np.ndarray:
+        """Arc length [m] along the chain (``s0`` = the ego's start) of each of ``positions`` (``[T, 2]``).
+
+        Each position is projected onto the chain lane nearest to it (lateral offset, plus the distance
+        outside the lane's used interval ``[starts[i], length]``), searching only from the lane of the
+        previous position onwards, so the route is walked forward (a lane change or a wide turn keeps the
+        longitudinal coordinate of the route's own lane). Before the first lane's start and past the last
+        lane's end the coordinate extrapolates along that lane.
+        """
+        pts = _as_track("positions", positions)
+        last = len(self.lanes) - 1
+        offsets = [0.0]
+        for lane, start in zip(self.lanes[:-1], self.starts[:-1]):
+            offsets.append(offsets[-1] + max(lane.length - start, 0.0))
+        out, first = [], 0
+        for p in pts:
+            best = None
+            for j in range(first, last + 1):
+                s, r = (float(v) for v in self.lanes[j].local_coordinates(p))
+                lo = self.starts[j] if j > 0 else -math.inf
+                hi = self.lanes[j].length if j < last else math.inf
+                cost = math.hypot(r, max(lo - s, 0.0, s - hi))
+                if best is None or cost < best[0] - 1e-9:
+                    best = (cost, j, min(max(s, lo), hi))
+            _, first, s = best
+            out.append(offsets[first] + s - self.starts[first])
+        return np.asarray(out, dtype=np.float64)
 
     def positions(self, n_steps: int) -> np.ndarray:
         """Target points ``0..n_steps`` as ``[n_steps + 1, 2]``; row ``k`` is at ``s0 + k * speed * dt``."""
@@ -198,7 +227,130 @@ def route_reference(env: Any, scenario: str | None = None, speed: float | None =
             if nxt == prev or nxt in indices:
                 break
             add(nxt)
-    return RouteReference(lanes=lanes, lane_indices=indices, starts=starts, s0=s0, speed=v_star, dt=dt)
+    destination = tuple(ego.route[-1][:2]) if ego.route else None
+    return RouteReference(lanes=lanes, lane_indices=indices, starts=starts, s0=s0, speed=v_star, dt=dt,
+                          destination=destination)
+
+
+# ------------------------------------------------------------- driving: success, progress, speed, actions
+
+MERGE_END_X: float = 370.0
+"""[m] merge-v0 ends an episode once the ego's x exceeds this (``MergeEnv._is_terminated``): the end of the merge zone."""
+
+SUCCESS_RULES: dict[str, str] = {
+    "highway": "no collision until the time limit (highway-env's duration, or evaluate's max_steps)",
+    "merge": f"no collision and the ego passes the end of the merge zone (x > {MERGE_END_X:g} m)",
+    "roundabout": "no collision and the ego leaves the ring by its planned exit (on road nx->nxs or after it)",
+    "intersection": "no collision and highway-env's IntersectionEnv.has_arrived (25 m into the exit road)",
+}
+"""One line per scenario: what ``success`` means (``docs/metrics.md``)."""
+
+
+def goal_reached(env: Any, scenario: str, reference: RouteReference | None = None) -> bool | None:
+    """Whether the ego of ``env`` (its current state) is at the scenario's goal; ``None`` for highway.
+
+    intersection: highway-env's own ``IntersectionEnv.has_arrived(ego)``; roundabout (highway-env has no
+    arrival test there): the ego's lane is on the last road of its planned route (``reference.destination``,
+    north exit ``nx -> nxs``) or on a road leaving that road's end (``nxs -> nxr``); a vehicle that has taken
+    its exit cannot re-enter the ring, so the final state tells whether it ever got there; merge: ego
+    ``x > MERGE_END_X``; highway's goal is the time limit, which only the episode's truncation tells.
+    """
+    from gapl.envs import highway_core
+
+    core = highway_core(env)
+    ego = core.vehicle
+    if scenario == "intersection":
+        return bool(core.has_arrived(ego))
+    if scenario == "roundabout":
+        if reference is None or reference.destination is None:
+            raise ValueError("goal_reached(roundabout) needs the episode's RouteReference with its destination")
+        return _on_or_after(tuple(ego.lane_index), reference.destination)
+    if scenario == "merge":
+        return bool(float(ego.position[0]) > MERGE_END_X)
+    if scenario == "highway":
+        return None
+    raise ValueError(f"scenario={scenario!r} is not one of {list(SUCCESS_RULES)}")
+
+
+def _on_or_after(lane_index: tuple, destination: tuple) -> bool:
+    return tuple(lane_index[:2]) == tuple(destination[:2]) or lane_index[0] == destination[1]
+
+
+def episode_success(scenario: str, crashed: bool, truncated: bool, arrived: bool | None) -> bool | None:
+    """``success`` of one episode (:data:`SUCCESS_RULES`): never with a collision; highway: the episode was
+    truncated (reached its time limit); the others: ``arrived`` (:func:`goal_reached` at the last step),
+    ``None`` when that is unknown."""
+    if scenario not in SUCCESS_RULES:
+        raise ValueError(f"scenario={scenario!r} is not one of {list(SUCCESS_RULES)}")
+    if crashed:
+        return False
+    if scenario == "highway":
+        return bool(truncated)
+    return None if arrived is None else bool(arrived)
+
+
+def progress(reference: RouteReference, trajectory: Any) -> float:
+    """Metres gained along the ego's route: arc length of ``p_T`` minus that of ``p_0`` on the route
+    centreline (:meth:`RouteReference.arc_lengths`); 0 for an episode without steps."""
+    arc = reference.arc_lengths(trajectory)
+    return float(arc[-1] - arc[0]) if arc.size else 0.0
+
+
+def mean_speed(trajectory: Any, dt: float) -> float:
+    """Distance travelled over time [m/s]: ``sum_t ||p_t - p_{t-1}|| / (T dt)`` (chords between decision
+    steps); NaN for an episode without steps."""
+    traj = _as_track("trajectory", trajectory)
+    if dt <= 0:
+        raise ValueError(f"dt={dt} must be > 0 (one decision step in seconds)")
+    steps = traj.shape[0] - 1
+    if steps < 1:
+        return math.nan
+    return float(np.linalg.norm(np.diff(traj, axis=0), axis=1).sum() / (steps * dt))
+
+
+def action_counts(actions: Iterable[int]) -> list[int]:
+    """How often each of the 5 actions (``gapl.actions.ACTION_NAMES`` order) was executed."""
+    from gapl.actions import ACTION_NAMES, N_ACTIONS
+
+    counts = [0] * N_ACTIONS
+    for a in actions:
+        a = int(a)
+        if not 0 <= a < N_ACTIONS:
+            raise ValueError(f"action {a} is not an index of {list(ACTION_NAMES)}")
+        counts[a] += 1
+    return counts
+
+
+def action_entropy(counts: Sequence[float]) -> float:
+    """Shannon entropy [bits] of the action histogram ``counts``: 0 for one action at every step,
+    ``log2(5) = 2.32`` for all 5 equally often; NaN for no actions."""
+    c = np.asarray(counts, dtype=np.float64)
+    if (c < 0).any():
+        raise ValueError(f"counts {list(counts)} must be >= 0")
+    total = c.sum()
+    if total <= 0:
+        return math.nan
+    p = c[c > 0] / total
+    return float(-(p * np.log2(p)).sum()) + 0.0  # + 0.0: no -0.0
+
+
+def modal_action(counts: Sequence[float]) -> str | None:
+    """The name of the most frequent action (lowest index on ties); ``None`` for no actions."""
+    from gapl.actions import ACTION_NAMES
+
+    c = list(counts)
+    if not c or sum(c) <= 0:
+        return None
+    return ACTION_NAMES[int(np.argmax(c))]
+
+
+def driving_metrics(scenario: str, reference: RouteReference, trajectory: Any, actions: Sequence[int], *,
+                    crashed: bool, truncated: bool, arrived: bool | None) -> dict[str, Any]:
+    """``success``, ``progress``, ``mean_speed``, ``action_counts``, ``action_entropy`` of one episode."""
+    counts = action_counts(actions)
+    return {"success": episode_success(scenario, crashed, truncated, arrived),
+            "progress": progress(reference, trajectory), "mean_speed": mean_speed(trajectory, reference.dt),
+            "action_counts": counts, "action_entropy": action_entropy(counts)}
 
 
 # ------------------------------------------------------------------------------ episode records
@@ -214,6 +366,10 @@ class EpisodeRecord:
     ``decision_ms`` mean wall time of the planner's ``act`` per step; ``llm_calls_per_step``
     litellm calls per step (cache misses, retries included); ``llm_prompts_per_step`` prompts the
     planner evaluated per step (cache hits included); ``trajectory``/``target`` ``[steps + 1, 2]``.
+    Driving (:func:`driving_metrics`, ``docs/metrics.md``): ``success`` the scenario's goal without a
+    collision (:data:`SUCCESS_RULES`), ``progress`` [m] along the route, ``mean_speed`` [m/s] distance
+    over time, ``action_counts`` executed actions per index, ``action_entropy`` [bits] of those counts;
+    ``None`` (empty counts) in records written before these fields existed.
     """
 
     planner: str
@@ -233,6 +389,11 @@ class EpisodeRecord:
     decision_ms: float
     llm_calls_per_step: float
     llm_prompts_per_step: float
+    success: bool | None = None
+    progress: float | None = None
+    mean_speed: float | None = None
+    action_entropy: float | None = None
+    action_counts: list[int] = field(default_factory=list)
     actions: list[int] = field(default_factory=list)
     trajectory: list[list[float]] = field(default_factory=list)
     target: list[list[float]] = field(default_factory=list)
@@ -274,8 +435,13 @@ class EpisodeTracker:
         self.decision_s.append(float(decision_s))
 
     def finish(self, *, planner: str, scenario: str, seed: int, episode: int, env_seed: int, truncated: bool,
-               llm_calls: int = 0, llm_prompts: int = 0, extra: dict[str, Any] | None = None) -> EpisodeRecord:
+               llm_calls: int = 0, llm_prompts: int = 0, extra: dict[str, Any] | None = None,
+               arrived: bool | None = None) -> EpisodeRecord:
+        """The record; ``arrived``: :func:`goal_reached` after the last step (needed for ``success`` on
+        intersection and roundabout; merge falls back on the last ``ego_position``)."""
         steps = len(self.rewards)
+        if arrived is None and scenario == "merge":
+            arrived = bool(float(self.positions[-1][0]) > MERGE_END_X)
         traj = np.stack(self.positions)
         target = self.reference.positions(steps)
         energy, comfort = energy_comfort(self.accs, self.steers, self.crashes, self.acc0, self.steer0)
@@ -289,14 +455,111 @@ class EpisodeTracker:
             llm_calls_per_step=llm_calls * per_step, llm_prompts_per_step=llm_prompts * per_step,
             actions=list(self.actions), trajectory=np.round(traj, 4).tolist(), target=np.round(target, 4).tolist(),
             extra=dict(extra or {}),
+            **driving_metrics(scenario, self.reference, traj, self.actions, crashed=any(self.crashes),
+                              truncated=bool(truncated), arrived=arrived),
         )
+
+
+DRIVING_FIELDS: tuple[str, ...] = ("success", "progress", "mean_speed", "action_entropy", "action_counts")
+"""The :class:`EpisodeRecord` fields of :func:`driving_metrics`."""
+
+
+def _has_driving(row: dict[str, Any]) -> bool:
+    return all(row.get(f) is not None for f in DRIVING_FIELDS) and bool(row.get("action_counts"))
+
+
+def recompute_driving(rows: Sequence[dict[str, Any]], scenario: str, env: dict[str, Any] | None = None,
+                      start_tolerance: float = 0.01) -> list[dict[str, Any]]:
+    """The driving fields of episode records written before those fields existed, from what they hold.
+
+    Records that have every field come back unchanged; the others as copies with what can be
+    recomputed exactly, and ``extra["recomputed"]`` naming those fields:
+
+    * ``action_counts``/``action_entropy``: from ``actions``;
+    * ``mean_speed``: from ``trajectory`` and the scenario's decision step (``env`` knobs or the defaults);
+    * ``success``: highway from ``crashed``/``truncated``; merge from the last position; intersection
+      from ``crashed``/``truncated`` (an intersection episode that ends neither by a collision nor by
+      the time limit ended by highway-env's arrival test, with ``offroad_terminal`` off, as here);
+    * ``progress`` and roundabout ``success`` need the route: only with ``env``
+      (``{"vehicles_count", "knobs"}`` of the evaluation, its ``summary.json`` config): the env is reset
+      at the record's ``env_seed``, and the result is kept only when the ego starts within
+      ``start_tolerance`` m of the recorded ``p_0``. Roundabout: the lane nearest the last position, with the
+      last step's chord as heading, must be on or after the planned exit (:func:`goal_reached`).
+
+    What cannot be recomputed stays ``None`` (tables show ``n/a``).
+    """
+    from gapl.envs import scenario_config
+
+    if scenario not in SUCCESS_RULES:
+        raise ValueError(f"scenario={scenario!r} is not one of {list(SUCCESS_RULES)}")
+    knobs = dict((env or {}).get("knobs") or {})
+    n_obs = int((env or {}).get("vehicles_count") or 10)
+    _, config = scenario_config(scenario, vehicles_count=n_obs, **knobs)
+    dt = 1.0 / float(config["policy_frequency"])
+    gym_env = None
+    out = []
+    for row in rows:
+        if _has_driving(row):
+            out.append(row)
+            continue
+        r, done = dict(row), []
+        r["extra"] = dict(row.get("extra") or {})
+        acts = r.get("actions")
+        if acts is not None and (len(acts) or not r.get("steps")):
+            r["action_counts"] = action_counts(acts)
+            ent = action_entropy(r["action_counts"])
+            r["action_entropy"] = None if math.isnan(ent) else ent
+            done += ["action_counts", "action_entropy"]
+        traj = np.asarray(r.get("trajectory") or [], dtype=np.float64).reshape(-1, 2)
+        if traj.shape[0] >= 2:
+            r["mean_speed"] = mean_speed(traj, dt)
+            done.append("mean_speed")
+        crashed, truncated = r.get("crashed"), r.get("truncated")
+        if scenario == "highway" and crashed is not None and truncated is not None:
+            r["success"] = episode_success(scenario, bool(crashed), bool(truncated), None)
+        elif scenario == "merge" and crashed is not None and traj.shape[0]:
+            r["success"] = episode_success(scenario, bool(crashed), False, bool(traj[-1, 0] > MERGE_END_X))
+        elif (scenario == "intersection" and crashed is not None and truncated is not None
+              and not config.get("offroad_terminal", False)):
+            r["success"] = episode_success(scenario, bool(crashed), bool(truncated), not truncated)
+        if r.get("success") is not None:
+            done.append("success")
+        if env is not None and r.get("env_seed") is not None and traj.shape[0]:
+            if gym_env is None:
+                from gapl.envs import make_gym_env
+
+                gym_env = make_gym_env(scenario, vehicles_count=n_obs, **knobs)
+            gym_env.reset(seed=int(r["env_seed"]))
+            core = gym_env.unwrapped
+            if float(np.linalg.norm(np.asarray(core.vehicle.position) - traj[0])) <= start_tolerance:
+                ref = route_reference(gym_env, scenario)
+                r["progress"] = progress(ref, traj)
+                done.append("progress")
+                if scenario == "roundabout" and crashed is not None and ref.destination is not None:
+                    chord = traj[-1] - traj[-2] if traj.shape[0] >= 2 else np.zeros(2)
+                    heading = math.atan2(chord[1], chord[0]) if np.linalg.norm(chord) > 1e-6 else None
+                    lane = core.road.network.get_closest_lane_index(traj[-1], heading)
+                    r["success"] = episode_success(scenario, bool(crashed), False,
+                                                   _on_or_after(tuple(lane), ref.destination))
+                    done.append("success")
+        if done:
+            r["extra"]["recomputed"] = done
+        out.append(r)
+    if gym_env is not None:
+        gym_env.close()
+    return out
 
 
 # ------------------------------------------------------------------------------------- summaries
 
-SUMMARY_METRICS: tuple[str, ...] = ("crashed", "ade", "fde", "env_return", "shaped_return", "energy", "comfort",
-                                    "steps", "decision_ms", "llm_calls_per_step", "llm_prompts_per_step")
-"""Per-episode fields that :func:`summarize` aggregates (``crashed`` -> the collision rate)."""
+SUMMARY_METRICS: tuple[str, ...] = ("crashed", "success", "progress", "mean_speed", "action_entropy", "ade", "fde",
+                                    "env_return", "shaped_return", "energy", "comfort", "steps", "decision_ms",
+                                    "llm_calls_per_step", "llm_prompts_per_step")
+"""Per-episode fields that :func:`summarize` aggregates (``crashed`` -> the collision rate, ``success`` -> the
+success rate); a field a record lacks (written before it existed) or holds as None is left out."""
+
+RATE_METRICS: tuple[str, ...] = ("crashed", "success")
+"""Per-episode 0/1 fields: their 95 % interval over episodes is Wilson's score interval."""
 
 
 def mean_std(values: Iterable[float | None]) -> dict[str, float | int | None]:
@@ -320,20 +583,96 @@ def summarize(records: Sequence[EpisodeRecord | dict[str, Any]]) -> dict[str, An
         raise ValueError("summarize needs at least one episode record")
 
     def agg(subset):
-        return {m: mean_std(float(r[m]) if r[m] is not None else None for r in subset) for m in SUMMARY_METRICS}
+        return {m: mean_std(float(r[m]) if r.get(m) is not None else None for r in subset) for m in SUMMARY_METRICS}
 
     seeds = sorted({int(r["seed"]) for r in rows})
     per_seed = {s: agg([r for r in rows if int(r["seed"]) == s]) for s in seeds}
     across = {m: mean_std(per_seed[s][m]["mean"] for s in seeds) for m in SUMMARY_METRICS}
     free = [r for r in rows if not r["crashed"]]
+    episodes = agg(rows)
     return {
         "planner": rows[0]["planner"], "scenario": rows[0]["scenario"], "n_episodes": len(rows), "seeds": seeds,
         "collision_rate": collision_rate(r["crashed"] for r in rows),
-        "episodes": agg(rows),
+        "success_rate": episodes["success"]["mean"],
+        "episodes": episodes,
         "per_seed": {str(s): {m: v["mean"] for m, v in per_seed[s].items()} for s in seeds},
         "across_seeds": across,
+        "ci95": {"episodes": {m: _interval(m, episodes[m], rows) for m in SUMMARY_METRICS},
+                 "across_seeds": {m: _t_interval(across[m]) for m in SUMMARY_METRICS}},
+        "actions": action_histogram(rows),
         "collision_free": {m: mean_std(r[m] for r in free) for m in ("ade", "fde", "env_return", "shaped_return")},
     }
+
+
+def driving_summary(records: Sequence[EpisodeRecord | dict[str, Any]]) -> dict[str, Any]:
+    """The driving metrics of ``records`` in one place (the main job's summary): ``success_rate`` with its
+    Wilson 95 % interval, mean ± std (and t interval) of ``progress`` [m], ``mean_speed`` [m/s] and
+    ``action_entropy`` [bits] over episodes, and the pooled action histogram with its modal action."""
+    rows = [r.to_json() if isinstance(r, EpisodeRecord) else dict(r) for r in records]
+    out: dict[str, Any] = {"episodes": len(rows)}
+    flags = [bool(r["success"]) for r in rows if r.get("success") is not None]
+    out["success_rate"] = sum(flags) / len(flags) if flags else None
+    ci = _interval("success", {}, rows)
+    out["success_ci95"] = ci
+    for m in ("progress", "mean_speed", "action_entropy"):
+        stat = mean_std(r.get(m) for r in rows)
+        out[m] = {**stat, "ci95": _t_interval(stat)}
+    hist = action_histogram(rows)
+    out["actions"] = {k: hist[k] for k in ("names", "counts", "fractions", "modal", "entropy_bits")}
+    out["actions_text"] = format_histogram(hist, top=5)
+    return out
+
+
+def _t_interval(stat: dict[str, Any]) -> list[float] | None:
+    from gapl.tables import confidence_interval
+
+    ci = confidence_interval(stat)
+    return None if ci is None else [float(ci[0]), float(ci[1])]
+
+
+def _interval(metric: str, stat: dict[str, Any], rows: Sequence[dict[str, Any]]) -> list[float] | None:
+    """95 % interval over episodes: Wilson's for the 0/1 :data:`RATE_METRICS`, Student's t for the others."""
+    from gapl.tables import wilson_interval
+
+    if metric in RATE_METRICS:
+        flags = [bool(r[metric]) for r in rows if r.get(metric) is not None]
+        ci = wilson_interval(sum(flags), len(flags))
+        return None if ci is None else [float(ci[0]), float(ci[1])]
+    return _t_interval(stat)
+
+
+def action_histogram(records: Sequence[EpisodeRecord | dict[str, Any]]) -> dict[str, Any]:
+    """The executed actions pooled over ``records``: ``counts`` and ``fractions`` per action (``names``
+    order), the ``modal`` action, the pooled histogram's ``entropy_bits``, and ``per_seed`` counts.
+
+    A record's counts are its ``action_counts``, else counted from its ``actions`` list (records written
+    before ``action_counts`` existed still hold the actions).
+    """
+    from gapl.actions import ACTION_NAMES, N_ACTIONS
+
+    total, per_seed = [0] * N_ACTIONS, {}
+    for r in records:
+        r = r.to_json() if isinstance(r, EpisodeRecord) else r
+        counts = r.get("action_counts") or action_counts(r.get("actions") or [])
+        seed = per_seed.setdefault(str(int(r.get("seed", 0))), [0] * N_ACTIONS)
+        for i, c in enumerate(counts):
+            total[i] += int(c)
+            seed[i] += int(c)
+    n = sum(total)
+    entropy = action_entropy(total)
+    return {"names": list(ACTION_NAMES), "counts": total, "fractions": [c / n if n else None for c in total],
+            "modal": modal_action(total), "entropy_bits": None if math.isnan(entropy) else entropy,
+            "per_seed": per_seed}
+
+
+def format_histogram(hist: dict[str, Any] | None, top: int = 2) -> str:
+    """``"SLOWER 88 %, IDLE 12 %"``: the ``top`` most frequent actions of :func:`action_histogram`; ``n/a``."""
+    if not hist or not sum(hist.get("counts") or []):
+        return "n/a"
+    order = sorted(range(len(hist["counts"])), key=lambda i: (-hist["counts"][i], i))
+    n = sum(hist["counts"])
+    return ", ".join(f"{hist['names'][i]} {100 * hist['counts'][i] / n:.0f} %" for i in order[:top]
+                     if hist["counts"][i])
 
 
 def plot_trajectories(records: Sequence[EpisodeRecord | dict[str, Any]], path: str, title: str = "") -> None:

@@ -8,9 +8,10 @@ five independent runs"), and ``std`` is the **sample** standard deviation (ddof 
 * :func:`welch`: Welch's unequal-variance t-test (``scipy.stats.ttest_ind(equal_var=False)``),
   two-sided; ``n/a`` (p ``None``, with the reason) when a side has fewer than 2 values or both
   stds are 0;
-* :func:`best_baseline`: the baseline with the lowest collision rate, ties broken by the highest
-  return (the paper tests GAPL against "the best baseline");
+* :func:`best_baseline`: the baseline with the highest success rate, ties broken by the lowest
+  collision rate, then the highest return (the paper tests GAPL against "the best baseline");
 * :func:`confidence_interval`: the t interval used to say whether a paper number agrees with ours;
+  :func:`wilson_interval`: Wilson's score interval of a rate from counts;
 * :func:`fmt_mean_std`, :func:`fmt_p`, :func:`markdown_table`: text.
 
 :data:`PAPER` quotes the GAPL paper's numbers (``../shared/reference/gapl-paper.tex``) so the
@@ -64,11 +65,13 @@ def welch(a: Sequence[float], b: Sequence[float]) -> dict[str, Any]:
 
 
 def best_baseline(stats: Mapping[str, Mapping[str, Stat]], candidates: Iterable[str], *,
-                  rate_key: str = "cr", return_key: str = "reward") -> str | None:
-    """The candidate with the lowest mean ``rate_key``; equal rates: the highest mean ``return_key``.
+                  rate_key: str = "cr", return_key: str = "reward", success_key: str | None = "success") -> str | None:
+    """The candidate with the highest mean ``success_key``; equal success: the lowest mean ``rate_key``;
+    then the highest mean ``return_key``.
 
     ``stats[name][metric]`` is an :func:`aggregate`; candidates without a rate are skipped, and a
-    missing return counts as worst. Ties that remain keep the order of ``candidates``.
+    missing success or return counts as worst (results made before success existed: all missing,
+    so the collision rate decides). Ties that remain keep the order of ``candidates``.
     """
     best, best_key = None, None
     for name in candidates:
@@ -76,7 +79,8 @@ def best_baseline(stats: Mapping[str, Mapping[str, Stat]], candidates: Iterable[
         if not s or s.get(rate_key, {}).get("mean") is None:
             continue
         ret = s.get(return_key, {}).get("mean")
-        key = (s[rate_key]["mean"], -(ret if ret is not None else -math.inf))
+        succ = s.get(success_key, {}).get("mean") if success_key else None
+        key = (-(succ if succ is not None else -math.inf), s[rate_key]["mean"], -(ret if ret is not None else -math.inf))
         if best_key is None or key < best_key:
             best, best_key = name, key
     return best
@@ -90,6 +94,22 @@ def confidence_interval(stat: Stat, level: float = 0.95) -> tuple[float, float] 
         return None
     half = float(stats.t.ppf(0.5 + level / 2, stat["n"] - 1)) * stat["std"] / math.sqrt(stat["n"])
     return stat["mean"] - half, stat["mean"] + half
+
+
+def wilson_interval(successes: int, n: int, level: float = 0.95) -> tuple[float, float] | None:
+    """Wilson's score interval of a rate ``successes / n`` (stays inside [0, 1] and is not empty at 0 or
+    ``n``, unlike the t interval of 0/1 values); ``None`` for ``n = 0``."""
+    from scipy import stats
+
+    if n <= 0:
+        return None
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes={successes} must lie in [0, n={n}]")
+    z = float(stats.norm.ppf(0.5 + level / 2))
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 # ------------------------------------------------------------------------------------------- text
