@@ -143,12 +143,13 @@ def scorer_for(cfg: dict, seed: int):
 
 
 def run_episode(cfg: dict, env, planner, seed: int, episode: int):
-    from gapl.metrics import EpisodeTracker, route_reference
+    from gapl.metrics import EpisodeTracker, goal_reached, route_reference
 
     env_seed, planner_seed = episode_seeds(seed, episode)
     obs, info = env.reset(seed=env_seed)
     planner.reset(env, planner_seed)
-    tracker = EpisodeTracker(route_reference(env, cfg["scenario"]), info)
+    reference = route_reference(env, cfg["scenario"])
+    tracker = EpisodeTracker(reference, info)
     calls0, prompts0 = planner.llm_counts()
     limit = cfg["max_steps"] or 10**9
     truncated = False
@@ -166,7 +167,7 @@ def run_episode(cfg: dict, env, planner, seed: int, episode: int):
     calls, prompts = planner.llm_counts()
     record = tracker.finish(planner=cfg["planner"], scenario=cfg["scenario"], seed=seed, episode=episode,
                             env_seed=env_seed, truncated=truncated, llm_calls=calls - calls0,
-                            llm_prompts=prompts - prompts0)
+                            llm_prompts=prompts - prompts0, arrived=goal_reached(env, cfg["scenario"], reference))
     planner.on_episode_end(record)
     scorer = scorer_for(cfg, seed)
     if scorer is not None:  # after the episode: the replay never touches the evaluated env or planner
@@ -183,24 +184,36 @@ def run_unit(cfg: dict, seed: int, episodes: list[int]) -> list[dict]:
 
 # ------------------------------------------------------------------------------------ driver side
 
-SUMMARY_ROWS = (("collision rate", "crashed"), ("ADE [m]", "ade"), ("FDE [m]", "fde"), ("env return", "env_return"),
+SUMMARY_ROWS = (("collision rate", "crashed"), ("success rate", "success"), ("progress [m]", "progress"),
+                ("mean speed [m/s]", "mean_speed"), ("action entropy [bits]", "action_entropy"),
+                ("ADE [m]", "ade"), ("FDE [m]", "fde"), ("env return", "env_return"),
                 ("shaped return", "shaped_return"), ("energy", "energy"), ("comfort (discomfort)", "comfort"),
                 ("steps", "steps"), ("decision [ms/step]", "decision_ms"), ("LLM calls/step", "llm_calls_per_step"),
                 ("LLM prompts/step", "llm_prompts_per_step"))
 
 
 def format_table(summary: dict) -> str:
+    """The summary as text: mean ± std and the 95 % interval (Wilson for the rates, t otherwise) per metric,
+    then the pooled action histogram."""
+    from gapl.metrics import format_histogram
+
     def cell(v):
-        if v["mean"] is None:
+        if v.get("mean") is None:
             return "n/a"
         return f"{v['mean']:.3f} ± {v['std']:.3f}"
 
+    def ci(where, key):
+        c = summary.get("ci95", {}).get(where, {}).get(key)
+        return "n/a" if c is None else f"[{c[0]:.3f}, {c[1]:.3f}]"
+
     head = (f"{summary['planner']} on {summary['scenario']}: {summary['n_episodes']} episodes, "
             f"seeds {summary['seeds']}, LLM backend: {summary['provenance'].get('llm_backend')}")
-    lines = [head, f"| {'metric':<22} | {'over episodes':>20} | {'over seed means':>20} |",
-             f"|{'-' * 24}|{'-' * 22}|{'-' * 22}|"]
+    lines = [head, f"| {'metric':<22} | {'over episodes':>20} | {'95 % CI':>20} | {'over seed means':>20} |",
+             f"|{'-' * 24}|{'-' * 22}|{'-' * 22}|{'-' * 22}|"]
     for label, key in SUMMARY_ROWS:
-        lines.append(f"| {label:<22} | {cell(summary['episodes'][key]):>20} | {cell(summary['across_seeds'][key]):>20} |")
+        lines.append(f"| {label:<22} | {cell(summary['episodes'].get(key, {})):>20} | {ci('episodes', key):>20} | "
+                     f"{cell(summary['across_seeds'].get(key, {})):>20} |")
+    lines.append(f"actions (pooled over episodes): {format_histogram(summary.get('actions'), top=5)}")
     return "\n".join(lines)
 
 
