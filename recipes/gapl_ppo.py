@@ -217,11 +217,19 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times):
     return actor, distiller, reward_norm, history, counters
 
 
+def _driving(episodes: list[dict]) -> dict:
+    """:func:`gapl.metrics.driving_summary` of :func:`stage_eval`'s episodes."""
+    from gapl.metrics import driving_summary
+
+    return driving_summary(episodes)
+
+
 def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm):
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+    from gapl.metrics import driving_metrics, goal_reached, route_reference
     from gapl.pipeline import make_gapl_env_from_config
 
     if cfg["eval"]["episodes"] == 0:
@@ -234,13 +242,22 @@ def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm):
     episodes = []
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for _ in range(cfg["eval"]["episodes"]):
-            td = env.rollout(10_000, actor, break_when_any_done=True)
+            td0 = env.reset()
+            reference = route_reference(env, cfg["scenario"])  # the state right after this episode's reset
+            td = env.rollout(10_000, actor, break_when_any_done=True, auto_reset=False, tensordict=td0)
             last = td[-1]["next"]
+            crashed = bool(last["crashed"].item())
+            trajectory = torch.cat([td0["ego_position"].reshape(1, 2), td["next", "ego_position"].reshape(-1, 2)])
             episodes.append({
-                "steps": int(td.shape[0]), "crashed": bool(last["crashed"].item()),
+                "steps": int(td.shape[0]), "crashed": crashed,
                 "return_shaped": float(last["episode_reward"].item()),
                 "return_env": float(last["gapl", "episode_env_reward"].item()) if ("gapl", "episode_env_reward")
                 in last.keys(True) else float(last["episode_reward"].item()),
+                # success, progress, speed, actions (gapl.metrics.driving_metrics; docs/metrics.md)
+                **driving_metrics(cfg["scenario"], reference, trajectory.double().numpy(),
+                                  td["action"].reshape(-1).tolist(), crashed=crashed,
+                                  truncated=bool(last["truncated"].item()),
+                                  arrived=goal_reached(env, cfg["scenario"], reference)),
             })
     env.close()
     counters = evaluator.counters.as_dict() if evaluator else None
@@ -325,6 +342,9 @@ def run(cfg: dict) -> dict:
         "frames": history[-1]["frames"] if history else 0,
         "eval_episodes": n,
         "collision_rate": sum(e["crashed"] for e in episodes) / n if n else None,
+        # success rate, progress, speed, action histogram (gapl.metrics.driving_summary; docs/metrics.md)
+        "success_rate": _driving(episodes)["success_rate"] if n else None,
+        "eval_driving": _driving(episodes) if n else None,
         "eval_return_env": sum(e["return_env"] for e in episodes) / n if n else None,
         "eval_return_shaped": sum(e["return_shaped"] for e in episodes) / n if n else None,
         "llm_calls_per_step_train": train_llm["calls_per_step"] if train_llm else 0.0,
