@@ -65,7 +65,7 @@ from typing import Any
 import numpy as np
 
 from gapl.actions import ACTION_NAMES, N_ACTIONS
-from gapl.config import ConfigError, check_choice, check_float, check_int, check_keys
+from gapl.config import ConfigError, check_choice, check_float, check_int
 from gapl.effects import EFFECT_NAMES, N_EFFECTS
 from gapl.io import atomic_save_npz, atomic_write_bytes, atomic_write_json, package_versions, remove_stale_temps
 
@@ -80,9 +80,6 @@ SCENE_KEYS: tuple[str, ...] = (
 TRUTH_FORMAT = "gapl-advice-truth-v1"
 ARRAY_KEYS: tuple[str, ...] = ("observation", "effects", "effects_std", "k1_effects", "policy", "episode", "step",
                                *SCENE_KEYS)
-_ENV_KNOBS = (
-    "lanes_count", "vehicles_density", "simulation_frequency", "policy_frequency", "duration", "highway_base",
-)
 ECE_BINS = 10
 
 
@@ -146,8 +143,7 @@ class TruthConfig:
         check_float("truth.speed_jitter", self.speed_jitter, min_value=0.0, max_value=0.5)
         check_int("truth.vehicles_count", self.vehicles_count, min_value=2, max_value=50)
         if not isinstance(self.env, dict):
-            raise ConfigError(f"truth.env={self.env!r} must be a mapping of scenario knobs {list(_ENV_KNOBS)}")
-        check_keys("truth.env", self.env, _ENV_KNOBS)
+            raise ConfigError(f"truth.env={self.env!r} must be a mapping of scenario knobs (gapl.envs.scenario_config)")
         check_int("truth.seed", self.seed, min_value=0)
         check_int("truth.stride", self.stride, min_value=1, max_value=1000)
         check_int("truth.per_episode", self.per_episode, min_value=1, max_value=10_000)
@@ -155,7 +151,10 @@ class TruthConfig:
         check_int("truth.workers", self.workers, min_value=1, max_value=64)
         if not isinstance(self.out, str) or not self.out:
             raise ConfigError(f"truth.out={self.out!r} must be a non-empty path")
-        self.env_kwargs()
+        try:
+            self.env_kwargs()
+        except (ConfigError, ValueError, TypeError) as err:
+            raise ConfigError(f"truth.env: {err}") from err
 
     def env_kwargs(self) -> dict[str, Any]:
         from gapl.envs import scenario_config
@@ -729,7 +728,7 @@ def render_section(report: dict[str, Any]) -> str:
              f"Command: `{report['command']}`", "",
              f"Truth set `{t['path']}`: {t['states']} states ({', '.join(f'{p} {n}' for p, n in t['states_per_policy'].items())}), "
              f"episode seed base {t['seed']}, K = {t['num_rollouts']} rollouts per action, L = {t['horizon']}; "
-             f"generated in {t['generation_s']} s on {report['machine']}. psi statistics: {report['psi_stats']}. "
+             f"its last generation run took {t['generation_s']} s wall; machine: {report['machine']}. psi statistics: {report['psi_stats']}. "
              f"Report: {report['seconds']} s.", "",
              "| source | agreement | regret | Spearman | crash Brier | crash ECE | valid |",
              "|---|---|---|---|---|---|---|"]
@@ -751,7 +750,7 @@ def render_section(report: dict[str, Any]) -> str:
     bp = next(iter(sources.values()))["by_policy"]
     cells = [f"{_f(bp[p]['regret_random'])}, {_f(bp[p]['regret_constant'])} ({bp[p]['constant_action']})"
              if p in bp else "n/a" for p in t["policies"]]
-    lines += ["| *baselines* | " + " | ".join(cells) + " |", ""]
+    lines += ["| *uniform random, best constant: regret* | " + " | ".join(cells) + " |", ""]
     lines += ["Share of states where each action is psi-best (truth) or chosen (source):", "",
               "| | " + " | ".join(ACTION_NAMES) + " |", "|---|" + "---|" * N_ACTIONS,
               "| truth (K = {}) | ".format(t["num_rollouts"]) + " | ".join(_pct(base["best_share"][a]) for a in ACTION_NAMES)

@@ -23,6 +23,8 @@ reflexion      LLM-driven      the LLM's top-ranked action; reflections on faile
                                stay in its prompt
 rollout        LLM-assisted    LLM top-k candidates, simulator rollouts scored by psi
 world_model    LLM-assisted    LLM top-k candidates, the grounder's effects scored by psi
+greedy         effect-greedy   argmax psi over all 5 actions of one effect source (the grounder
+                               or the LLM), no candidate filtering
 =============  ==============  ===============================================================
 
 All LLM calls go through :class:`gapl.llm.evaluator.LLMEffectEvaluator` (litellm; default the
@@ -50,11 +52,14 @@ PLANNER_CATEGORIES: dict[str, str] = {
     "reflexion": "LLM-driven",
     "rollout": "LLM-assisted",
     "world_model": "LLM-assisted",
+    "greedy": "effect-greedy",
 }
 PLANNERS: tuple[str, ...] = tuple(PLANNER_CATEGORIES)
-NEEDS_GROUNDER: tuple[str, ...] = ("saycan", "rollout", "world_model")
+NEEDS_GROUNDER: tuple[str, ...] = ("saycan", "rollout", "world_model", "greedy")
 """Planners that need a grounder checkpoint (its effects, or its warm-up statistics for psi)."""
 NEEDS_CHECKPOINT: tuple[str, ...] = ("ppo", "gapl")
+GREEDY_SOURCES: tuple[str, ...] = ("grounder", "llm")
+"""Effect sources of the ``greedy`` planner (``planner_options.greedy_source``)."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +73,7 @@ class PlannerOptions:
         saycan_temperature: temperature of the softmax that turns the LLM's rewards into SayCan's
             usefulness probabilities.
         max_reflections: reflections kept in Reflexion's prompt (oldest dropped first).
+        greedy_source: whose effects ``greedy`` scores by psi: ``grounder`` or ``llm``.
     """
 
     horizon: int = 10
@@ -75,6 +81,7 @@ class PlannerOptions:
     top_k: int = 3
     saycan_temperature: float = 1.0
     max_reflections: int = 3
+    greedy_source: str = "grounder"
 
     def __post_init__(self):
         check_int("planner_options.horizon", self.horizon, min_value=1, max_value=100)
@@ -83,6 +90,7 @@ class PlannerOptions:
         check_float("planner_options.saycan_temperature", self.saycan_temperature, min_value=0.0, max_value=100.0,
                     min_inclusive=False)
         check_int("planner_options.max_reflections", self.max_reflections, min_value=0, max_value=20)
+        check_choice("planner_options.greedy_source", self.greedy_source, GREEDY_SOURCES)
 
 
 class Planner:
@@ -570,11 +578,46 @@ class WorldModelPlanner(Planner):
         return {**super().describe(), "grounder": self.grounder.checkpoint, "top_k": self.top_k}
 
 
+class GreedyPlanner(Planner):
+    """The advice as a driver: ``argmax_a psi(o(a))`` over all 5 actions of one effect source.
+
+    ``greedy_source=grounder``: the grounder's effects; ``llm``: the LLM's (an invalid answer
+    gives IDLE). psi uses the grounder checkpoint's warm-up statistics either way. No candidate
+    filtering, no simulator access: it drives as well as the source's advice is good
+    (``docs/advice.md``; its upper bound is ``rollout`` with ``top_k=5``).
+    """
+
+    name = "greedy"
+
+    def __init__(self, scenario, llm_config, options: PlannerOptions, grounder: _Grounder, env_knobs):
+        super().__init__()
+        self.source = options.greedy_source
+        self.grounder = grounder
+        if self.source == "llm":
+            self.llm = _LLMEffects(scenario, llm_config, options.horizon, env_knobs)
+
+    def effects(self, obs, info) -> np.ndarray | None:
+        """The source's effects ``[5, 4]`` (None for an invalid LLM answer)."""
+        if self.llm is None:
+            return self.grounder.effects(obs)
+        eff, valid = self.llm.effects(obs, info)
+        return eff if valid else None
+
+    def act(self, env, obs, info):
+        eff = self.effects(obs, info)
+        if eff is None:
+            return ACTION_INDEX["IDLE"]
+        return _argmax_among(self.grounder.psi(eff))
+
+    def describe(self):
+        return {**super().describe(), "grounder": self.grounder.checkpoint, "greedy_source": self.source}
+
+
 # --------------------------------------------------------------------------------------- factory
 
 PLANNER_CLASSES: dict[str, type[Planner]] = {
     cls.name: cls for cls in (IDMMobilPlanner, RandomPlanner, PolicyPlanner, GAPLPlanner, SayCanPlanner,
-                              ReflexionPlanner, RolloutPlanner, WorldModelPlanner)
+                              ReflexionPlanner, RolloutPlanner, WorldModelPlanner, GreedyPlanner)
 }
 assert tuple(PLANNER_CLASSES) == PLANNERS
 
@@ -609,5 +652,6 @@ def make_planner(
     if name == "reflexion":
         return ReflexionPlanner(scenario, llm_config, options, knobs)
     g = _Grounder(grounder, scenario, vehicles_count)
-    cls = {"saycan": SayCanPlanner, "rollout": RolloutPlanner, "world_model": WorldModelPlanner}[name]
+    cls = {"saycan": SayCanPlanner, "rollout": RolloutPlanner, "world_model": WorldModelPlanner,
+           "greedy": GreedyPlanner}[name]
     return cls(scenario, llm_config, options, g, knobs)

@@ -1,5 +1,5 @@
 # Evaluate a planner (a trained policy or a baseline): python recipes/evaluate.py planner=idm_mobil scenario=merge
-# Planners: idm_mobil | random | ppo | gapl | saycan | reflexion | rollout | world_model (docs/baselines.md).
+# Planners: idm_mobil | random | ppo | gapl | saycan | reflexion | rollout | world_model | greedy (docs/baselines.md).
 # Metrics (docs/metrics.md): collision rate, ADE/FDE against the route centreline at the scenario's
 # reference speed, env return, energy, comfort, decision time and LLM calls per step.
 planner: idm_mobil
@@ -9,7 +9,7 @@ seeds: [0]                 # fixed evaluation seeds; each (seed, episode) has it
 workers: 2                 # processes; each builds its own env and planner
 max_steps: null            # cap on decision steps per episode (null: the env's own end)
 checkpoint: null           # ppo / gapl: a recipes/gapl_ppo.py checkpoint.pt; "{seed}" is replaced by each seed
-grounder: artifacts/grounder/${scenario}-n${env.vehicles_count}/grounder.pt  # saycan, rollout, world_model
+grounder: artifacts/grounder/${scenario}-n${env.vehicles_count}/grounder.pt  # saycan, rollout, world_model, greedy
 shaped_from: null          # a GAPL run's checkpoint.pt ("{seed}" replaced): each episode's shaped_return under
                            # that run's shaped reward (gapl.shaped_return; docs/metrics.md); null: not scored
 env:
@@ -21,6 +21,7 @@ planner_options:
   top_k: 3                 # LLM candidate set (rollout, world_model); 5 = all actions, no LLM
   saycan_temperature: 1.0  # softmax of the LLM's rewards (saycan)
   max_reflections: 3       # reflexion memory
+  greedy_source: grounder  # greedy: argmax psi of the grounder's effects (grounder) or the LLM's (llm)
 llm:
   model: gapl-rules/v1     # any litellm model string; gapl-rules/v1 is rule-based, not a language model
   temperature: 0.7
