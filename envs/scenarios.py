@@ -33,7 +33,7 @@ import highway_env  # noqa: F401  (registers the envs)
 import numpy as np
 
 from gapl.actions import N_ACTIONS
-from gapl.config import check_choice, check_float, check_int, deep_merge
+from gapl.config import ConfigError, check_choice, check_float, check_int, deep_merge
 from gapl.effects import ego_control
 
 SCENARIOS: dict[str, str] = {
@@ -99,6 +99,7 @@ def scenario_config(
     duration: float | None = None,
     highway_base: str = "highway-fast-v0",
     overrides: dict[str, Any] | None = None,
+    fast_sim: bool = True,
 ) -> tuple[str, dict[str, Any]]:
     """Validate the knobs and return ``(env_id, full highway-env config)``.
 
@@ -114,8 +115,13 @@ def scenario_config(
         duration: episode length [s] (highway, roundabout, intersection; merge ends at the road end).
         highway_base: ``highway-fast-v0`` (default) or ``highway-v0``.
         overrides: any further highway-env config, deep-merged last.
+        fast_sim: build the env from :mod:`gapl.envs.fast_sim`'s exact fast twins (``True``) or from
+            stock highway-env (``False``); the same simulation bit for bit, so it does not change the
+            config returned here (:func:`make_gym_env` uses it).
     """
     check_choice("scenario", scenario, SCENARIOS)
+    if not isinstance(fast_sim, bool):
+        raise ConfigError(f"fast_sim={fast_sim!r} must be a boolean; allowed values: [True, False]")
     check_int("vehicles_count", vehicles_count, min_value=2, max_value=50)
     env_id = SCENARIOS[scenario]
     if scenario == "highway":
@@ -210,9 +216,18 @@ class GAPLInfoWrapper(gym.Wrapper):
         return obs, float(reward), bool(terminated), bool(truncated), self._info(info)
 
 
-def make_gym_env(scenario: str, **knobs: Any) -> GAPLInfoWrapper:
-    """A gymnasium env for ``scenario`` with GAPL's action set, observation and info keys."""
-    env_id, config = scenario_config(scenario, **knobs)
+def make_gym_env(scenario: str, *, fast_sim: bool = True, **knobs: Any) -> GAPLInfoWrapper:
+    """A gymnasium env for ``scenario`` with GAPL's action set, observation and info keys.
+
+    ``fast_sim=True`` builds highway-env's env class with :mod:`gapl.envs.fast_sim`'s exact fast
+    paths (same observations, rewards and states bit for bit; refused with ``FastSimUnavailable`` if
+    the installed highway-env is not the checked one); ``False`` builds stock highway-env.
+    """
+    env_id, config = scenario_config(scenario, fast_sim=fast_sim, **knobs)
+    if fast_sim:
+        from gapl.envs.fast_sim import fast_env_id
+
+        env_id = fast_env_id(env_id)
     env = gym.make(env_id, config=config)
     if env.unwrapped.action_space.n != N_ACTIONS:  # configured on reset; check after one
         env.reset(seed=0)
