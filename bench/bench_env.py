@@ -1,6 +1,14 @@
 """Env and rollout throughput, per scenario, measured in one run.
 
     python bench/bench_env.py [--steps 300] [--states 8] [--horizon 10] [--scenarios highway merge ...]
+    python bench/bench_env.py --fast-sim [--steps 300] [--repeats 3]   # stock vs fast simulator only
+
+--fast-sim table: raw gymnasium steps/s of stock highway-env (``make_gym_env(fast_sim=False)``) and
+of gapl.envs.fast_sim's bit-identical twins (``fast_sim=True``), the same seeded random actions and
+reset seeds, best of --repeats alternating runs; ratio = fast / stock (goal >= 2 on highway and
+roundabout, >= 1.6 on merge and intersection).
+
+Default table (all envs built with the default fast_sim=True):
 
 Columns:
   gym steps/s      raw gymnasium env (same config), uniform random actions
@@ -33,13 +41,14 @@ def _actions(n, seed=0):
     return np.random.default_rng(seed).integers(5, size=n)
 
 
-def bench_gym(scenario, steps):
+def bench_gym(scenario, steps, fast_sim=True):
     import gymnasium as gym
 
     from gapl.envs import scenario_config
+    from gapl.envs.fast_sim import fast_env_id
 
     env_id, cfg = scenario_config(scenario)
-    env = gym.make(env_id, config=cfg)
+    env = gym.make(fast_env_id(env_id) if fast_sim else env_id, config=cfg)
     episode = 0
     env.reset(seed=episode)
     acts = _actions(steps)
@@ -131,6 +140,24 @@ def bench_rollouts_parallel(scenario, n_states, horizon, workers):
     return samples / max(r[1] for r in res)
 
 
+def bench_fast_sim(scenarios, steps, repeats):
+    """Stock vs fast gym steps/s per scenario (best of alternating runs); prints a markdown table."""
+    goals = {"highway": 2.0, "roundabout": 2.0, "merge": 1.6, "intersection": 1.6}
+    rows = []
+    for s in scenarios:
+        stock = fast = 0.0
+        for _ in range(repeats):
+            stock = max(stock, bench_gym(s, steps, fast_sim=False))
+            fast = max(fast, bench_gym(s, steps, fast_sim=True))
+        rows.append((s, stock, fast, fast / stock, goals.get(s)))
+        print(f"done {s}", flush=True)
+    print(f"\n{steps} env steps, best of {repeats} alternating runs, load average before: {os.getloadavg()[0]:.1f}\n")
+    print("| scenario | stock steps/s | fast steps/s | fast / stock | goal |")
+    print("|---|---|---|---|---|")
+    for s, stock, fast, ratio, goal in rows:
+        print(f"| {s} | {stock:.1f} | {fast:.1f} | {ratio:.2f} | {'>= %.1f' % goal if goal else '-'} |")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenarios", nargs="+", default=["highway", "merge", "roundabout", "intersection"])
@@ -138,7 +165,11 @@ def main():
     p.add_argument("--states", type=int, default=12)
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--fast-sim", action="store_true", help="only the stock vs fast simulator table")
     a = p.parse_args()
+    if a.fast_sim:
+        bench_fast_sim(a.scenarios, a.steps, a.repeats)
+        return
     rows = []
     for s in a.scenarios:
         gym_sps = trl_sps = 0.0

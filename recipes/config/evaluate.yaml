@@ -14,7 +14,7 @@ shaped_from: null          # a GAPL run's checkpoint.pt ("{seed}" replaced): eac
                            # that run's shaped reward (gapl.shaped_return; docs/metrics.md); null: not scored
 env:
   vehicles_count: 10       # N
-  knobs: {}                # lanes_count, vehicles_density, duration, ... (gapl.envs.scenario_config)
+  knobs: {}                # lanes_count, vehicles_density, duration, ... (gapl.envs.scenario_config); fast_sim: false = stock highway-env (default true: gapl.envs.fast_sim, bit-identical)
 planner_options:
   horizon: 10              # L: prompt horizon and rollout length
   num_rollouts: 1          # K (rollout)
