@@ -295,16 +295,16 @@ def load_policy_checkpoint(path: str | os.PathLike) -> tuple[Any, dict[str, Any]
     5 logits. Weights come from ``state["actor"]`` if the checkpoint has it, else from the
     actor part of the ``ClipPPOLoss`` state (``actor_network_params.*``).
     """
-    import torch
     from torchrl.data import Categorical
 
     from gapl.envs import FEATURES
     from gapl.policy import make_actor_critic
+    from gapl.runs import EVAL_FIX, load_run_checkpoint
 
     path = str(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"policy checkpoint {path!r} does not exist (train one with recipes/gapl_ppo.py)")
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = load_run_checkpoint(path, fix=EVAL_FIX)  # a damaged file: DamagedFileError naming it
     if not isinstance(state, dict) or "config" not in state or not ({"actor", "loss"} & set(state)):
         raise ConfigError(f"{path!r} is not a recipes/gapl_ppo.py checkpoint (needs 'config' and 'loss' or 'actor')")
     cfg = state["config"]

@@ -52,12 +52,13 @@ class ShapedReturnScorer:
         from gapl.config import ConfigError
         from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
         from gapl.pipeline import make_gapl_env_from_config
+        from gapl.runs import EVAL_FIX, load_run_checkpoint
         from gapl.utility import Distiller, RunningNorm
 
         self.checkpoint = str(checkpoint)
         if not Path(self.checkpoint).is_file():
             raise FileNotFoundError(f"shaped_from={self.checkpoint!r} does not exist (a recipes/gapl_ppo.py checkpoint.pt)")
-        state = torch.load(self.checkpoint, map_location="cpu", weights_only=False)
+        state = load_run_checkpoint(self.checkpoint, fix=EVAL_FIX)  # a damaged file: DamagedFileError naming it
         if not isinstance(state, dict) or not {"config", "distiller", "reward_norm"} <= set(state):
             raise ConfigError(f"shaped_from={self.checkpoint!r} is not a recipes/gapl_ppo.py checkpoint "
                               "(needs 'config', 'distiller' and 'reward_norm')")

@@ -56,6 +56,7 @@ def validate(cfg: dict) -> None:
     from gapl.envs import SCENARIOS, scenario_config
     from gapl.llm.evaluator import LLMConfig
     from gapl.planners import NEEDS_CHECKPOINT, NEEDS_GROUNDER, PLANNERS, PlannerOptions
+    from gapl.runs import EVAL_FIX, load_run_checkpoint
 
     check_keys("config", cfg, TOP_KEYS)
     check_choice("planner", cfg["planner"], PLANNERS)
@@ -82,12 +83,14 @@ def validate(cfg: dict) -> None:
             if not isinstance(path, str) or not os.path.isfile(path):
                 raise FileNotFoundError(f"shaped_from={path!r} (seed {s}) does not exist; it must be a "
                                         "recipes/gapl_ppo.py checkpoint.pt of a preset with a shaped reward")
+            load_run_checkpoint(path, fix=EVAL_FIX)  # a damaged file fails here, before any episode
     if cfg["planner"] in NEEDS_CHECKPOINT:
         if not cfg["checkpoint"]:
             raise ConfigError(f"planner={cfg['planner']!r} needs checkpoint=<recipes/gapl_ppo.py checkpoint.pt>")
         for s in seeds:
             if not os.path.isfile(checkpoint_for(cfg, s)):
                 raise FileNotFoundError(f"checkpoint={checkpoint_for(cfg, s)!r} (seed {s}) does not exist")
+            load_run_checkpoint(checkpoint_for(cfg, s), fix=EVAL_FIX)
     if cfg["planner"] in NEEDS_GROUNDER and not (cfg["grounder"] and os.path.isfile(cfg["grounder"])):
         raise FileNotFoundError(f"planner={cfg['planner']!r} needs grounder=<grounder.pt>; {cfg['grounder']!r} "
                                 "does not exist (recipes/gapl_ppo.py or recipes/train_grounder.py make one)")

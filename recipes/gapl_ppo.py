@@ -9,6 +9,7 @@ Checkpoints every ``checkpoint_every`` batches; ``resume=true`` continues after 
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import sys
@@ -71,10 +72,50 @@ def _summary_of(batch, key):
     return batch["next", key].squeeze(-1)[done].float()
 
 
-def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dict):
+RESUME_STATE_KEYS = ("loss", "distiller", "reward_norm", "optim", "torch_rng", "batch", "frames", "config")
+"""What a ``checkpoint.pt`` must hold for ``resume=true`` (besides ``actor`` and ``history``, read when present)."""
+
+
+def load_resume_state(cfg: dict, out: Path) -> dict | None:
+    """The training state ``resume=true`` continues from (``None``: train from scratch), checked
+    before any work: a damaged ``checkpoint.pt``/``history.json`` or a checkpoint of another config
+    (:func:`gapl.runs.config_differences`) is a ``ConfigError`` naming the file and what to do.
+
+    The returned state always has ``history`` (rows of batches 1..``batch``): the checkpoint's own,
+    or, for a checkpoint written without it, ``history.json`` cut to the checkpoint's batches."""
+    import logging
+
+    from gapl.config import ConfigError
+    from gapl.runs import RESUME_FIX, config_differences, load_run_checkpoint, read_history
+
+    state_path = out / "checkpoint.pt"
+    if not cfg["resume"]:
+        return None
+    if not state_path.exists():
+        logging.getLogger("gapl.gapl_ppo").warning(
+            "resume=true: nothing to resume, %s does not exist; training from scratch", state_path)
+        return None
+    state = load_run_checkpoint(state_path, fix=RESUME_FIX)
+    missing = [k for k in RESUME_STATE_KEYS if k not in state]
+    if missing:
+        raise ConfigError(f"{state_path} is not a complete recipes/gapl_ppo.py checkpoint (missing {missing}): "
+                          f"{RESUME_FIX}")
+    diffs = config_differences(state["config"], cfg)
+    if diffs:
+        raise ConfigError(f"resume=true: {state_path} was written with another config (checkpoint -> now: "
+                          f"{'; '.join(diffs)}); resume with the checkpoint's values, choose another out=, or run "
+                          "with resume=false to train from scratch")
+    if "history" not in state:  # a checkpoint written without its history: history.json, cut to its batches
+        hist_path = out / "history.json"
+        rows = read_history(hist_path, fix=f"delete it to resume with no history rows before batch "
+                                            f"{state['batch']}, or restore it") if hist_path.exists() else []
+        state["history"] = [r for r in rows if isinstance(r.get("batch"), int) and r["batch"] <= state["batch"]]
+    return state
+
+
+def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dict, resume_state: dict | None = None):
     import torch
 
-    from gapl.io import remove_stale_temps
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
     from gapl.pipeline import make_gapl_env_from_config
     from gapl.utility import Distiller, RunningNorm
@@ -85,23 +126,52 @@ def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dic
     distiller, reward_norm = Distiller(mean, std), RunningNorm()
     uses_llm = cfg["preset"] in ("gapl", "wo_sim")
     evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"])) if uses_llm else None
-    state_path, done_batches = out / "checkpoint.pt", 0
-    if cfg["resume"] and state_path.exists():
-        remove_stale_temps(state_path)  # left by a kill during a checkpoint write
-        remove_stale_temps(out / "history.json")
-        done_batches = torch.load(state_path, map_location="cpu", weights_only=False)["batch"]
+    done_batches = resume_state["batch"] if resume_state else 0
     # a resumed run goes on with new episodes (env seed offset by the batches done), not a replay of the first ones
     env = make_gapl_env_from_config(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=p["num_envs"],
                                     seed=cfg["seed"] + 1_000_003 * done_batches)
     try:
-        return _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times)
+        return _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times, resume_state)
     except BaseException:
         if not env.is_closed:
             env.close()
         raise
 
 
-def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times):
+@contextlib.contextmanager
+def _writing(path: Path):
+    """Around a ``gapl.io`` atomic write of ``path``: a failed write (full disk, read-only filesystem,
+    no permission) becomes a ``ConfigError`` naming the file; the previous version stays as it was."""
+    from gapl.config import ConfigError
+
+    try:
+        yield
+    except OSError as err:
+        raise ConfigError(f"cannot write {path} ({_os_reason(err)}): {_STORAGE_FIX}") from err
+
+
+def _write(path: Path, data: bytes) -> None:
+    """``gapl.io.atomic_write_bytes`` under :func:`_writing`."""
+    from gapl.io import atomic_write_bytes
+
+    with _writing(path):
+        atomic_write_bytes(path, data)
+
+
+_STORAGE_FIX = ("free disk space or make the directory writable, or choose another out=; the files written before "
+                "(checkpoint.pt, history.json) are intact, so resume=true continues from the last checkpoint")
+
+
+def _os_reason(err: OSError) -> str:
+    import errno as _errno
+    import os
+
+    name = _errno.errorcode.get(err.errno, "") if err.errno else ""
+    text = err.strerror or (os.strerror(err.errno) if err.errno else str(err))
+    return f"{name}: {text}" if name else text
+
+
+def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times, resume_state=None):
     import torch
     from torchrl.collectors import Collector
     from torchrl.objectives import ClipPPOLoss
@@ -109,7 +179,6 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times):
     from torchrl.record.loggers import CSVLogger
     from tqdm.auto import tqdm
 
-    from gapl.io import atomic_write_bytes
     from gapl.policy import make_actor_critic
     from gapl.transforms import GRO_EFFECTS_KEY, LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY
     from gapl.utility import distiller_loss
@@ -130,24 +199,35 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times):
     optim = torch.optim.Adam([{"params": loss_mod.parameters(), "lr": p["lr"]},
                               {"params": distiller.parameters(), "lr": p["distiller_lr"]}])
     state_path = out / "checkpoint.pt"
-    start_batch, frames_done = 0, 0
-    if cfg["resume"] and state_path.exists():
-        state = torch.load(state_path, map_location="cpu", weights_only=False)
-        loss_mod.load_state_dict(state["loss"])
-        if "actor" in state:
-            actor.load_state_dict(state["actor"])
-        distiller.load_state_dict(state["distiller"])
-        reward_norm.load_state_dict(state["reward_norm"])
-        optim.load_state_dict(state["optim"])
-        torch.set_rng_state(state["torch_rng"])
-        start_batch, frames_done = state["batch"], state["frames"]
+    start_batch, frames_done, history = 0, 0, []
+    if resume_state is not None:
+        state = resume_state
+        try:
+            loss_mod.load_state_dict(state["loss"])
+            if "actor" in state:
+                actor.load_state_dict(state["actor"])
+            distiller.load_state_dict(state["distiller"])
+            reward_norm.load_state_dict(state["reward_norm"])
+            optim.load_state_dict(state["optim"])
+            torch.set_rng_state(state["torch_rng"])
+        except (RuntimeError, KeyError, ValueError, TypeError) as err:
+            from gapl.runs import RESUME_FIX, DamagedFileError, error_reason
+
+            raise DamagedFileError(f"{state_path} does not fit this run's model ({error_reason(err)}): "
+                                   f"{RESUME_FIX}") from None
+        start_batch, frames_done, history = state["batch"], state["frames"], list(state["history"])
+    # the pair on disk matches the checkpoint: history.json restored from it, log rows past it dropped
+    _write(out / "history.json", json.dumps(history, indent=1).encode())
+    from gapl.runs import truncate_csv_logs
+
+    if (out / "logs").is_dir():
+        truncate_csv_logs(out / "logs", frames_done)
     remaining = p["total_frames"] - frames_done
     loggers = [CSVLogger(exp_name="train", log_dir=str(out / "logs"))]
     if importlib.util.find_spec("tensorboard") is not None:  # TensorBoard too, when it is installed
         from torchrl.record.loggers import TensorboardLogger
 
         loggers.append(TensorboardLogger(exp_name="train", log_dir=str(out / "tensorboard")))
-    history = json.loads((out / "history.json").read_text()) if (cfg["resume"] and (out / "history.json").exists()) else []
     t0 = time.time()
     if remaining > 0:
         collector = Collector(env, actor, frames_per_batch=p["frames_per_batch"], total_frames=remaining,
@@ -203,9 +283,9 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times):
                 torch.save({"loss": loss_mod.state_dict(), "actor": actor.state_dict(), "distiller": distiller.state_dict(),
                             "reward_norm": reward_norm.state_dict(), "optim": optim.state_dict(),
                             "torch_rng": torch.get_rng_state(), "batch": batch_idx, "frames": frames_done,
-                            "config": cfg}, buf)
-                atomic_write_bytes(state_path, buf.getvalue())
-                atomic_write_bytes(out / "history.json", json.dumps(history, indent=1).encode())
+                            "config": cfg, "history": history}, buf)
+                _write(state_path, buf.getvalue())  # the history inside: a kill before the next line loses no row
+                _write(out / "history.json", json.dumps(history, indent=1).encode())
         bar.close()
         collector.shutdown()
     else:
@@ -264,6 +344,13 @@ def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm):
     return episodes, counters
 
 
+MAX_NUM_ENVS = 64
+"""Upper bound of ``ppo.num_envs``: one process per env (``ParallelEnv``); more only thrashes a machine."""
+
+MAX_TOTAL_FRAMES = 1_000_000_000
+"""Upper bound of ``ppo.total_frames`` (1e9: years of collection at this pipeline's tens of frames per second)."""
+
+
 def validate(cfg: dict):
     """Check every value of the config before any work; returns the ``LLMConfig``.
 
@@ -297,9 +384,10 @@ def validate(cfg: dict):
     check_int("decision.top_n", d["top_n"], min_value=1, max_value=5)
     check_choice("decision.mask_actions", d["mask_actions"], (True, False))
     p = cfg["ppo"]
-    for key, lo in (("num_envs", 1), ("frames_per_batch", 1), ("total_frames", 1), ("epochs", 1), ("minibatch", 1),
-                    ("seq_len", 1), ("d_model", 8)):
+    for key, lo in (("frames_per_batch", 1), ("epochs", 1), ("minibatch", 1), ("seq_len", 1), ("d_model", 8)):
         check_int(f"ppo.{key}", p[key], min_value=lo)
+    check_int("ppo.num_envs", p["num_envs"], min_value=1, max_value=MAX_NUM_ENVS)
+    check_int("ppo.total_frames", p["total_frames"], min_value=1, max_value=MAX_TOTAL_FRAMES)
     for key in ("gamma", "lmbda"):
         check_float(f"ppo.{key}", p[key], min_value=0.0, max_value=1.0)
     for key, hi in (("clip", 1.0), ("entropy", 10.0), ("lr", 1.0), ("distiller_lr", 1.0), ("lambda_ppo", 100.0),
@@ -314,14 +402,61 @@ def validate(cfg: dict):
     return LLMConfig(**cfg["llm"])
 
 
+STORAGE_ERRNOS = frozenset({"ENOSPC", "EDQUOT", "EROFS", "EACCES", "EPERM", "ENOTDIR", "EISDIR", "EEXIST", "EFBIG"})
+"""``OSError``s of the run directory that :func:`run` reports as ``ConfigError`` (full disk, read-only,
+no permission, a file in the way) instead of a traceback."""
+
+
+def lock_run_dir(out: Path):
+    """A held :class:`gapl.locks.DirLock` on the run directory ``out`` (created if missing).
+
+    Raises ``ConfigError``: another process runs in ``out`` (``LockedError``, naming it), ``out`` is
+    a file, or it cannot be created or written."""
+    import errno as _errno
+
+    from gapl.config import ConfigError
+    from gapl.locks import DirLock
+
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"out={str(out)!r} is a file, not a directory; choose a directory for the run")
+    try:
+        return DirLock(out, what="run directory (out=)").acquire()
+    except OSError as err:
+        if _errno.errorcode.get(err.errno) not in STORAGE_ERRNOS:
+            raise
+        raise ConfigError(f"out={str(out)!r} cannot be used as the run directory ({_os_reason(err)}"
+                          f"{': ' + str(err.filename) if err.filename else ''}); choose a writable directory") from None
+
+
 def run(cfg: dict) -> dict:
+    """The whole job in the run directory ``cfg["out"]``, locked for its duration (one run per ``out=``);
+    returns the summary. Every error a user can act on is a ``ConfigError`` (``error: ...``, exit 2)."""
+    import errno as _errno
+
+    from gapl.config import ConfigError
+    from gapl.io import remove_stale_temps
+
+    llm_cfg = validate(cfg)
+    out = Path(cfg["out"])
+    lock = lock_run_dir(out)
+    try:
+        for name in ("checkpoint.pt", "history.json", "summary.json"):
+            remove_stale_temps(out / name)  # left by a kill during a write; no other writer while we hold the lock
+        return _run_locked(cfg, llm_cfg, out, load_resume_state(cfg, out))
+    except OSError as err:
+        if _errno.errorcode.get(err.errno) not in STORAGE_ERRNOS:
+            raise
+        where = f" {err.filename}" if err.filename else ""
+        raise ConfigError(f"cannot write{where} ({_os_reason(err)}): {_STORAGE_FIX}") from err
+    finally:
+        lock.release()
+
+
+def _run_locked(cfg: dict, llm_cfg, out: Path, resume_state: dict | None) -> dict:
     import torch
 
     from gapl.io import atomic_write_json
 
-    llm_cfg = validate(cfg)
-    out = Path(cfg["out"])
-    out.mkdir(parents=True, exist_ok=True)
     times = {}
     t = time.time()
     data, meta = stage_warmup(cfg)
@@ -331,7 +466,7 @@ def run(cfg: dict) -> dict:
     t = time.time()
     ckpt = stage_grounder(cfg, data, meta) if cfg["preset"] in ("gapl", "wo_llm") else None
     times["grounder_s"] = round(time.time() - t, 1)
-    actor, distiller, reward_norm, history, train_llm = stage_train(cfg, ckpt, stats, out, times)
+    actor, distiller, reward_norm, history, train_llm = stage_train(cfg, ckpt, stats, out, times, resume_state)
     t = time.time()
     episodes, eval_llm = stage_eval(cfg, ckpt, actor, distiller, reward_norm)
     times["eval_s"] = round(time.time() - t, 1)
@@ -353,7 +488,9 @@ def run(cfg: dict) -> dict:
         "stage_seconds": times,
         "last_batch": history[-1] if history else None,
     }
-    atomic_write_json(out / "summary.json", {**summary, "episodes": episodes, "llm_train": train_llm, "llm_eval": eval_llm})
+    with _writing(out / "summary.json"):
+        atomic_write_json(out / "summary.json", {**summary, "episodes": episodes, "llm_train": train_llm,
+                                                 "llm_eval": eval_llm})
     return summary
 
 

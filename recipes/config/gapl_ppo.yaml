@@ -44,9 +44,10 @@ decision:
   top_n: 5                 # LLM candidate set size
   mask_actions: false      # restrict the policy to the LLM's candidates
 ppo:
-  num_envs: 4              # parallel envs (Appendix A)
+  num_envs: 4              # parallel envs (Appendix A); allowed: 1..64
   frames_per_batch: 256
   total_frames: 4096       # small budget (GAPL stops crashing after ~1.5k on highway, docs/decision.md); paper-size: README
+                           # allowed: 1..1e9; may grow on resume=true (the one PPO key that may)
   epochs: 4
   minibatch: 128
   gamma: 0.95

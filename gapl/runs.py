@@ -1,0 +1,168 @@
+"""The run directory of ``recipes/gapl_ppo.py``: reading its checkpoint and history with clear errors.
+
+A run directory (``out=``) holds ``checkpoint.pt`` (the training state, the run's config and its
+history: one row per PPO batch up to the checkpoint), ``history.json`` (a readable copy of that
+history, rewritten after every checkpoint and on resume) and ``logs/`` (TorchRL CSV logs, one
+``<step>,<value>`` row per batch, the step being the frame count).
+
+Every reader of a run's checkpoint (the resume of the main job, ``gapl.planners``,
+``gapl.shaped_return``, ``recipes/evaluate.py``) goes through :func:`load_run_checkpoint`, so a
+truncated or garbage file is a :class:`DamagedFileError` (a ``ConfigError``: recipes print
+``error: ...`` and exit with code 2) naming the file and what to do, never a raw unpickling error.
+
+Example:
+    >>> from gapl.runs import load_run_checkpoint
+    >>> state = load_run_checkpoint("runs/gapl_ppo/highway-gapl-s0/checkpoint.pt",
+    ...                             fix="retrain with recipes/gapl_ppo.py")  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from gapl.config import ConfigError
+
+CHECKPOINT_NAME = "checkpoint.pt"
+HISTORY_NAME = "history.json"
+
+RESUME_FIX = ("delete it (or run with resume=false) to train from scratch, or restore it from a copy")
+"""What to do about a damaged checkpoint that ``resume=true`` should continue from."""
+
+EVAL_FIX = "restore it from a copy, or train the run again with recipes/gapl_ppo.py"
+"""What to do about a damaged checkpoint given to an evaluation (``checkpoint=``, ``shaped_from=``)."""
+
+RESUME_KEYS = ("scenario", "preset", "seed", "env", "warmup.samples", "warmup.horizon", "warmup.num_rollouts",
+               "decision", "ppo")
+"""Config keys (a key names itself and everything under it) that a resumed run must share with the
+checkpoint's run: what defines the env, the data, the reward and the model."""
+
+RESUME_KEYS_GROUNDER = ("grounder.max_epochs", "grounder.patience", "grounder.lr")
+"""Also compared for the presets with a grounder (``gapl``, ``wo_llm``)."""
+
+RESUME_KEYS_LLM = ("llm.model", "llm.temperature", "llm.n_samples", "llm.quantize")
+"""Also compared for the presets with an LLM (``gapl``, ``wo_sim``)."""
+
+RESUME_FREE = ("ppo.total_frames",)
+"""Keys under :data:`RESUME_KEYS` that may change on resume (a larger budget continues the run)."""
+
+
+class DamagedFileError(ConfigError):
+    """A run's file exists but cannot be read. The message names the file and what to do."""
+
+
+def error_reason(err: BaseException) -> str:
+    """``"<ExceptionType>: <message>"`` on one line, at most ~160 characters of message."""
+    text = " ".join(str(err).split())
+    if len(text) > 160:
+        text = text[:157] + "..."
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+def load_run_checkpoint(path: str | os.PathLike, *, fix: str) -> dict[str, Any]:
+    """The state dict of a ``recipes/gapl_ppo.py`` ``checkpoint.pt`` (loaded on the CPU).
+
+    Args:
+        path: the checkpoint; it must exist (callers name a missing file in their own terms).
+        fix: what the user should do about a damaged file, e.g. :data:`RESUME_FIX`.
+
+    Raises:
+        DamagedFileError: the file cannot be unpickled (truncated, garbage, a failed copy) or does
+            not hold a dict with the run's ``config``.
+    """
+    import torch
+
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # UnpicklingError, EOFError, RuntimeError (zip reader), ...
+        raise DamagedFileError(f"{path} is damaged ({error_reason(err)}): {fix}") from None
+    if not isinstance(state, dict) or not isinstance(state.get("config"), dict):
+        raise DamagedFileError(f"{path} is not a recipes/gapl_ppo.py checkpoint (no dict with its 'config'): {fix}")
+    return state
+
+
+def read_history(path: str | os.PathLike, *, fix: str) -> list[dict[str, Any]]:
+    """The rows of a run's ``history.json``; :class:`DamagedFileError` naming the file if it is not a
+    JSON list of objects."""
+    path = Path(path)
+    try:
+        rows = json.loads(path.read_text())
+    except (UnicodeDecodeError, ValueError) as err:
+        raise DamagedFileError(f"{path} is damaged ({error_reason(err)}): {fix}") from None
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise DamagedFileError(f"{path} is damaged (not a list of batch rows): {fix}")
+    return rows
+
+
+def _flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(cfg, dict):
+        return {prefix: cfg}
+    out: dict[str, Any] = {}
+    for k, v in cfg.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, key))
+        else:
+            out[key] = v
+    return out
+
+
+_MISSING = object()
+
+
+def resume_keys(preset: str) -> tuple[str, ...]:
+    """The keys :func:`config_differences` compares for a run of ``preset``."""
+    keys = RESUME_KEYS
+    if preset in ("gapl", "wo_llm"):
+        keys += RESUME_KEYS_GROUNDER
+    if preset in ("gapl", "wo_sim"):
+        keys += RESUME_KEYS_LLM
+    return keys
+
+
+def config_differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """``["<key>: <old> -> <new>", ...]`` for every key of :func:`resume_keys` (of both runs' presets)
+    whose value differs between the checkpoint's config and the current one (``(not set)`` where
+    a config lacks it); :data:`RESUME_FREE` keys are ignored."""
+    keys = set(resume_keys(stored.get("preset", ""))) | set(resume_keys(current.get("preset", "")))
+    old, new = _flatten(stored), _flatten(current)
+
+    def selected(key: str) -> bool:
+        return key not in RESUME_FREE and any(key == k or key.startswith(k + ".") for k in keys)
+
+    diffs = []
+    for key in sorted(k for k in set(old) | set(new) if selected(k)):
+        a, b = old.get(key, _MISSING), new.get(key, _MISSING)
+        if a != b:
+            show = lambda v: "(not set)" if v is _MISSING else repr(v)  # noqa: E731
+            diffs.append(f"{key}: {show(a)} -> {show(b)}")
+    return diffs
+
+
+def truncate_csv_logs(directory: str | os.PathLike, max_step: int) -> int:
+    """Drop the rows of every ``<directory>/**/*.csv`` log whose step (first column) is above
+    ``max_step``, or that cannot be read (a line cut by a kill). Rewritten atomically; returns how
+    many rows were dropped. Used on resume (``max_step`` = the checkpoint's frames) so that the
+    batches after the checkpoint, which the resumed run trains again, are not logged twice."""
+    from gapl.io import atomic_write_bytes
+
+    dropped = 0
+    for path in sorted(Path(directory).rglob("*.csv")):
+        lines = path.read_text(errors="replace").splitlines(keepends=True)
+        keep = []
+        for line in lines:
+            try:
+                ok = line.endswith("\n") and float(line.split(",", 1)[0]) <= max_step
+            except ValueError:
+                ok = False
+            if ok:
+                keep.append(line)
+        if len(keep) != len(lines):
+            dropped += len(lines) - len(keep)
+            atomic_write_bytes(path, "".join(keep).encode())
+    return dropped
