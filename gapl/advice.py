@@ -323,6 +323,17 @@ def _covered(done: dict[int, int], need: int) -> int:
     return min(total, need)
 
 
+def truth_is_current(cfg: TruthConfig) -> bool:
+    """Whether ``cfg.out`` holds an assembled set made with exactly ``cfg``'s settings (it is then reused as is)."""
+    out = Path(cfg.out)
+    if not ((out / "meta.json").is_file() and (out / "truth.npz").is_file()):
+        return False
+    try:
+        return json.loads((out / "meta.json").read_text()).get("identity") == cfg.identity()
+    except (OSError, ValueError):
+        return False
+
+
 def generate_truth(cfg: TruthConfig, progress: bool = True) -> Path:
     """Generate (or resume, or reuse, or extend) the truth set of ``cfg``; returns ``cfg.out``."""
     from tqdm.auto import tqdm
@@ -330,11 +341,8 @@ def generate_truth(cfg: TruthConfig, progress: bool = True) -> Path:
     from gapl.locks import DirLock
 
     out = Path(cfg.out)
-    meta_path = out / "meta.json"
-    if meta_path.exists() and (out / "truth.npz").exists():
-        meta = json.loads(meta_path.read_text())
-        if meta.get("identity") == cfg.identity():
-            return out
+    if truth_is_current(cfg):
+        return out
     with DirLock(out, what="truth set directory (truth.out=)"):
         _check_identity_on_disk(cfg)
         t0 = time.time()

@@ -67,6 +67,7 @@ def grounders_for(cfg: dict, scenario: str) -> dict[str, str]:
 
 def validate(cfg: dict) -> None:
     """Fail before any long work, naming the field."""
+    from gapl import advice
     from gapl.advice import check_grounder
     from gapl.config import ConfigError, check_choice, check_keys
     from gapl.envs import SCENARIOS
@@ -95,10 +96,8 @@ def validate(cfg: dict) -> None:
             check_grounder(path, s, tcfg.vehicles_count)
         if psi_stats not in ("auto", "truth"):
             check_grounder(psi_stats.replace("{scenario}", s), s, tcfg.vehicles_count)
-        if not cfg["generate"]:
-            from gapl.advice import load_truth
-
-            load_truth(tcfg.out)
+        if not cfg["generate"] or advice.truth_is_current(tcfg):  # a set to be used as is must be whole
+            advice.load_truth(tcfg.out)
 
 
 def machine() -> str:

@@ -167,6 +167,12 @@ def test_bad_truth_sets_are_named(truth_dir, tmp_path):
         advice.load_truth(cut)
     with pytest.raises(FileNotFoundError, match="no meta.json and truth.npz"):
         advice.load_truth(tmp_path / "missing")
+    # the recipe refuses a damaged set that it would reuse, before any work
+    cfg = recipe_cfg(**{"scenarios": ["highway"], "truth.out": str(cut), "doc": str(tmp_path / "a.md"),
+                        **{f"truth.{k}": v for k, v in TINY.items() if k != "scenario"}})
+    with pytest.raises(ConfigError, match="is empty"):
+        advice_report.run(cfg, "test")
+    assert not (tmp_path / "a.md").exists()
 
 
 # ------------------------------------------------------------------------- recipe
