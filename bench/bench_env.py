@@ -151,7 +151,7 @@ def bench_fast_sim(scenarios, steps, repeats):
             fast = max(fast, bench_gym(s, steps, fast_sim=True))
         rows.append((s, stock, fast, fast / stock, goals.get(s)))
         print(f"done {s}", flush=True)
-    print(f"\n{steps} env steps, best of {repeats} alternating runs, load average before: {os.getloadavg()[0]:.1f}\n")
+    print(f"\n{steps} env steps, best of {repeats} alternating runs, 1-min load average at the end: {os.getloadavg()[0]:.1f} (2 cores)\n")
     print("| scenario | stock steps/s | fast steps/s | fast / stock | goal |")
     print("|---|---|---|---|---|")
     for s, stock, fast, ratio, goal in rows:
