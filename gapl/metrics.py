@@ -1,5 +1,7 @@
 """Evaluation metrics (paper, "Metrics"): collision rate, ADE/FDE against a target trajectory,
-env and shaped return, energy and comfort per episode. Definitions: ``docs/metrics.md``.
+env and shaped return, energy and comfort per episode; and whether the episode drove
+(:func:`driving_metrics`): success (the scenario's goal without a collision), progress along the
+route, mean speed, the action histogram and its entropy. Definitions: ``docs/metrics.md``.
 
 Pure functions work on numpy arrays (positions in metres, world frame, one row per decision
 step). :func:`route_reference` builds the **target trajectory** from the env at reset; it depends

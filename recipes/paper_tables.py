@@ -55,9 +55,15 @@ BUDGET_KEYS = ("seeds", "sensitivity_seeds", "frames", "frames_per_batch", "num_
                "vehicles_count", "grounder", "train_overrides", "table1", "table2", "table3", "fig3", "appf", "table4")
 ESTIMATE_KEYS = ("train_frames_per_s", "warmup_samples_per_s", "env_steps_per_s", "episode_steps", "cell_start_s",
                  "grounder_s", "parallel_speedup", "score_steps_per_s")
-# table metric -> (label, field of gapl.metrics.EpisodeRecord, scale, lower is better)
-METRICS = {"cr": ("CR [%]", "crashed", 100.0, True), "ade": ("ADE [m]", "ade", 1.0, True),
-           "fde": ("FDE [m]", "fde", 1.0, True), "reward": ("Reward (env return)", "env_return", 1.0, False)}
+# table metric -> (label, field of gapl.metrics.EpisodeRecord, scale, lower is better; None: neither)
+METRICS = {"cr": ("CR [%]", "crashed", 100.0, True), "success": ("Success [%]", "success", 100.0, False),
+           "progress": ("Progress [m]", "progress", 1.0, False), "speed": ("Speed [m/s]", "mean_speed", 1.0, False),
+           "entropy": ("Action entropy [bits] (modal action)", "action_entropy", 1.0, None),
+           "ade": ("ADE [m]", "ade", 1.0, True), "fde": ("FDE [m]", "fde", 1.0, True),
+           "reward": ("Reward (env return)", "env_return", 1.0, False)}
+DRIVING = {"success", "progress", "mean_speed", "action_entropy"}
+"""Fields that evaluation cells made before they existed lack: recomputed from their episodes.jsonl
+where the records allow (:func:`gapl.metrics.recompute_driving`), else n/a."""
 SHAPED_METRIC = {"shaped": ("Shaped return (GAPL run's reward)", "shaped_return", 1.0, False)}
 """Table 1 only: each episode's return under the same-seed GAPL run's shaped reward (score cells)."""
 ALL_METRICS = {**METRICS, **SHAPED_METRIC}
@@ -602,8 +608,9 @@ def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
         result["checkpoint"] = str(out / "checkpoint.pt")
     else:
         summary = _load_recipe("evaluate" if spec["kind"] == "eval" else "shaped_return").run(cfg)
-        result = {k: summary[k] for k in ("planner", "scenario", "n_episodes", "seeds", "collision_rate", "per_seed",
-                                          "across_seeds", "collision_free", "provenance")}
+        result = {k: summary[k] for k in ("planner", "scenario", "n_episodes", "seeds", "collision_rate",
+                                          "success_rate", "per_seed", "across_seeds", "ci95", "actions",
+                                          "collision_free", "provenance")}
     record = {"key": spec["key"], "kind": spec["kind"], "meta": spec["meta"], "command": spec["command"],
               "wall_s": round(time.time() - t0, 1), "finished": _dt.datetime.now().isoformat(timespec="seconds"),
               "result": result}
@@ -662,35 +669,95 @@ def execute(cells: dict[str, Cell], keys: list[str], cfg: dict[str, Any], log) -
 # ------------------------------------------------------------------------------------ results
 
 
+_RECOMPUTED: dict[str, dict[str, Any]] = {}
+
+
+def recomputed_driving(cell: Cell) -> dict[str, Any]:
+    """Per-seed means of the driving fields (:data:`DRIVING`) and the pooled action histogram of an
+    evaluation cell, from its ``episodes.jsonl`` (:func:`gapl.metrics.recompute_driving`: exact where the
+    records allow, None where not); ``{}`` without the file. Cached per cell directory."""
+    from gapl.metrics import action_histogram, mean_std, recompute_driving
+
+    key = str(cell.dir)
+    if key not in _RECOMPUTED:
+        path = cell.dir / "episodes.jsonl"
+        if not path.exists():
+            _RECOMPUTED[key] = {}
+            return _RECOMPUTED[key]
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        for r in rows:
+            r.setdefault("seed", cell.meta.get("seed", 0))
+        rows = recompute_driving(rows, cell.meta["scenario"], env=cell.config.get("env"))
+        seeds = sorted({int(r["seed"]) for r in rows})
+        _RECOMPUTED[key] = {
+            "per_seed": {str(s): {f: mean_std(r.get(f) for r in rows if int(r["seed"]) == s)["mean"] for f in DRIVING}
+                         for s in seeds},
+            "actions": action_histogram(rows)}
+    return _RECOMPUTED[key]
+
+
 def per_seed_values(cells: dict[str, Cell], entry: dict[str, Any], field_name: str) -> list[float]:
     """One value per seed: the mean of ``field_name`` over that seed's evaluation episodes
-    (``shaped_return``: from the entry's score cells, the evaluation cells have none)."""
+    (``shaped_return``: from the entry's score cells, the evaluation cells have none). A driving field
+    (:data:`DRIVING`) that a cell's result lacks comes from :func:`recomputed_driving`; None where that
+    cannot say either (shown as n/a)."""
     vals = []
     for k in entry.get("scores", []) if field_name == "shaped_return" else entry["evals"]:
         res = cells[k].result()
         if res is None:
             continue
         for seed, metrics in res["per_seed"].items():
-            vals.append(metrics[field_name])
+            value = metrics.get(field_name)
+            if value is None and field_name in DRIVING:
+                value = recomputed_driving(cells[k]).get("per_seed", {}).get(seed, {}).get(field_name)
+            vals.append(value)
     return vals
 
 
+def pooled_actions(cells: dict[str, Cell], entry: dict[str, Any]) -> dict[str, Any] | None:
+    """The action histogram pooled over the entry's evaluation cells (their results', else recomputed)."""
+    total, names = None, None
+    for k in entry["evals"]:
+        res = cells[k].result()
+        if res is None:
+            continue
+        hist = res.get("actions") or recomputed_driving(cells[k]).get("actions")
+        if not hist or not sum(hist["counts"]):
+            continue
+        names = hist["names"]
+        total = list(hist["counts"]) if total is None else [a + b for a, b in zip(total, hist["counts"])]
+    return None if total is None else {"names": names, "counts": total}
+
+
 def entry_stats(cells: dict[str, Cell], entry: dict[str, Any], metrics: dict | None = None) -> dict[str, Any]:
+    """An :func:`gapl.tables.aggregate` over seeds per metric; ``entropy`` also holds the pooled action
+    histogram (``actions``) and its ``modal`` action with that action's share."""
+    from gapl.metrics import modal_action
     from gapl.tables import aggregate
 
-    return {m: aggregate(per_seed_values(cells, entry, spec[1])) for m, spec in (metrics or METRICS).items()}
+    stats = {m: aggregate(per_seed_values(cells, entry, spec[1])) for m, spec in (metrics or METRICS).items()}
+    if "entropy" in stats:
+        hist = pooled_actions(cells, entry)
+        stats["entropy"]["actions"] = hist
+        stats["entropy"]["modal"] = None if hist is None else modal_action(hist["counts"])
+        stats["entropy"]["modal_share"] = None if hist is None else max(hist["counts"]) / sum(hist["counts"])
+    return stats
 
 
 def _cell_text(stat, metric, best=False) -> str:
     from gapl.tables import fmt_mean_std
 
     text = fmt_mean_std(stat, scale=ALL_METRICS[metric][2])
+    if metric == "entropy" and stat.get("modal"):
+        text += f" ({stat['modal']} {100 * stat['modal_share']:.0f} %)"
     return f"**{text}**" if best and text != "n/a" else text
 
 
 def _best_in_row(stats_by_col: dict[str, dict[str, Any]], metric: str) -> str | None:
+    if ALL_METRICS[metric][3] is None:  # neither direction is better (action entropy)
+        return None
     vals = {c: s[metric]["mean"] for c, s in stats_by_col.items() if s[metric]["mean"] is not None}
-    if not vals:
+    if not vals or (len(vals) > 1 and len(set(vals.values())) == 1):  # nothing to compare, or all equal
         return None
     pick = min if ALL_METRICS[metric][3] else max
     return pick(vals, key=vals.get)
@@ -701,12 +768,13 @@ def build_table1(cfg, cells, entries) -> tuple[str, dict[str, Any]]:
 
     labels = cfg["method_labels"]
     methods = list(dict.fromkeys(e["method"] for e in entries))
-    header = ["Scenario", "Metric", *[labels[m] for m in methods], "best baseline", "p (GAPL vs best)"]
+    header = ["Scenario", "Metric", *[labels[m] for m in methods], "best baseline (success, then CR)",
+              "p (GAPL vs best)"]
     rows, data = [], {}
     for scenario in dict.fromkeys(e["scenario"] for e in entries):
         es = {e["method"]: e for e in entries if e["scenario"] == scenario}
         stats = {m: entry_stats(cells, e, ALL_METRICS) for m, e in es.items()}
-        best = best_baseline(stats, [m for m in methods if m != "gapl"])
+        best = best_baseline(stats, [m for m in methods if m != "gapl"], success_key="success")
         tests = {}
         for metric, (label, fld, _scale, _low) in ALL_METRICS.items():
             tests[metric] = welch(stats["gapl"][metric]["values"], stats[best][metric]["values"]) if best else \
@@ -746,7 +814,7 @@ def build_table3(cfg, cells, entries):
         what = "no grounder (preset wo_sim)" if e["size"] == 0 else "gapl"
         paper = PAPER["table3"].get(e["paper_size"], {})
         ref = [f"{paper[m][0]:.2f} ± {paper[m][1]:.2f}" if m in paper else "—" for m in ("ade", "fde", "reward")]
-        rows.append([e["size"], e["paper_size"], what, *[fmt_mean_std(stats[m], scale=METRICS[m][2]) for m in METRICS],
+        rows.append([e["size"], e["paper_size"], what, *[_cell_text(stats[m], m) for m in METRICS],
                      *ref])
         data[str(e["size"])] = {"paper_size": e["paper_size"], "what": what, **stats}
     return markdown_table(header, rows), data
@@ -759,7 +827,7 @@ def build_fig3(cfg, cells, entries):
     rows, data = [], {}
     for e in entries:
         stats = entry_stats(cells, e)
-        rows.append([e["scenario"], e["length"], *[fmt_mean_std(stats[m], scale=METRICS[m][2]) for m in METRICS]])
+        rows.append([e["scenario"], e["length"], *[_cell_text(stats[m], m) for m in METRICS]])
         data.setdefault(e["scenario"], {})[str(e["length"])] = stats
     return markdown_table(header, rows), data
 
@@ -788,7 +856,7 @@ def build_appf(cfg, cells, entries):
         stats = {**entry_stats(cells, e), **final_training_returns(cells, e)}
         w = ", ".join(f"{x:g}" for x in e["weights"])
         rows.append([e["scenario"], f"{e['config']} ({w})",
-                     *[fmt_mean_std(stats[m], scale=METRICS[m][2]) for m in METRICS],
+                     *[_cell_text(stats[m], m) for m in METRICS],
                      fmt_mean_std(stats["train_env_return"]), fmt_mean_std(stats["train_shaped_return"])])
         data.setdefault(e["scenario"], {})[e["config"]] = {"weights": e["weights"], **stats}
     return markdown_table(header, rows), data
@@ -799,11 +867,12 @@ def build_table4(cfg, cells, entries):
 
     labels = cfg["method_labels"]
     header = ["Scenario", "Method", "decision time [ms/step]", "LLM prompts/step", "litellm calls/step (cache misses)",
-              "training: litellm calls/step", "paper time [ms]", "paper calls/step"]
+              "training: litellm calls/step", "paper time [ms]", "paper calls/step", METRICS["cr"][0],
+              METRICS["success"][0]]
     rows, data = [], {}
     for e in entries:
         stats = {f: aggregate(per_seed_values(cells, e, f))
-                 for f in ("decision_ms", "llm_prompts_per_step", "llm_calls_per_step")}
+                 for f in ("decision_ms", "llm_prompts_per_step", "llm_calls_per_step", "crashed", "success")}
         trains = [cells[k].result() for k in e["trains"] if cells[k].done]
         train_calls = aggregate(r["llm_calls_per_step_train"] for r in trains)
         hits = aggregate(r["llm_cache_hit_rate_train"] for r in trains)
@@ -813,11 +882,12 @@ def build_table4(cfg, cells, entries):
         rows.append([e["scenario"], labels[e["method"]], fmt_mean_std(stats["decision_ms"], digits=1),
                      fmt_mean_std(stats["llm_prompts_per_step"]), fmt_mean_std(stats["llm_calls_per_step"]),
                      train_text,
-                     f"{paper[0]:g}" if paper else "—", f"{paper[1]:g}" if paper else "—"])
+                     f"{paper[0]:g}" if paper else "—", f"{paper[1]:g}" if paper else "—",
+                     _cell_text(stats["crashed"], "cr"), _cell_text(stats["success"], "success")])
         data.setdefault(e["scenario"], {})[e["method"]] = {**stats, "train_llm_calls_per_step": train_calls,
                                                            "train_llm_cache_hit_rate": hits,
                                                            "paper": list(paper) if paper else None}
-    return markdown_table(header, rows, ["l", "l", *["r"] * 6]), data
+    return markdown_table(header, rows, ["l", "l", *["r"] * 8]), data
 
 
 BUILDERS = {"table1": build_table1, "table2": build_table2, "table3": build_table3, "fig3": build_fig3,
@@ -1130,7 +1200,10 @@ def write_report(cfg, cells, tables, selected, run_info, out: Path) -> dict[str,
           f"{run_info['cells_wall_s'] / 60:.1f} min",
           "* every number: mean ± sample std (ddof 1) over seeds; a seed's value is the mean over its "
           f"{b['eval_episodes']} evaluation episodes (`recipes/evaluate.py`, deterministic, the same episodes for "
-          "every method). CR in % of episodes; ADE/FDE against the route-centreline target (`docs/metrics.md`); "
+          "every method). CR in % of episodes; Success in % of episodes that reach the scenario's goal without "
+          "a collision; Progress [m] along the ego's route; Speed [m/s] distance over time; action entropy in bits "
+          "(0: one action at every step) with the modal action's share of all steps (`docs/metrics.md`); "
+          "ADE/FDE against the route-centreline target (`docs/metrics.md`); "
           "Reward = highway-env's env return; Table 1's shaped return is the paper's Reward, under the same-seed GAPL "
           "run's reward (`docs/metrics.md`). Bold: best in the row.",
           "", "## What this budget shrinks", "", budget_table(cfg), ""]
@@ -1153,9 +1226,12 @@ def write_report(cfg, cells, tables, selected, run_info, out: Path) -> dict[str,
         md += [text, ""]
         if t == "table1":
             scores = [k for e in entries for k in e.get("scores", ())]
-            md += ["p: two-sided Welch's t-test of GAPL's per-seed values against the best baseline's (lowest "
-                   "collision rate, ties: highest return), one per metric; n/a with fewer than 2 seeds or both "
-                   "stds 0.", "",
+            md += ["p: two-sided Welch's t-test of GAPL's per-seed values against the best baseline's (highest "
+                   "success rate, ties: lowest collision rate, then highest return), one per metric; n/a with fewer "
+                   "than 2 seeds or both stds 0. Success, progress, speed and the action entropy with the modal "
+                   "action (share of all evaluation steps) are defined in `docs/metrics.md`; cells evaluated "
+                   "before they existed show them recomputed from their episodes where the records allow, else "
+                   "n/a.", "",
                    "Shaped return: every method's evaluation episodes replayed through the GAPL run of the same "
                    "scenario and seed (its LLM, grounder, frozen distiller and Nor(r_env), weights (w_llm, w_gro, "
                    "w_env)) and its shaped reward summed (`recipes/shaped_return.py`, `docs/metrics.md`). It is the "
