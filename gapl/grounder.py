@@ -45,9 +45,11 @@ class GrounderConfig:
     n_heads: int = 4
     n_layers: int = 2
     dropout: float = 0.0
+    ego_relative: bool = False  # also feed each vehicle's (x, y, vx, vy) minus the ego's (transformer only)
 
     def __post_init__(self):
         check_choice("arch", self.arch, ("transformer", "mlp"))
+        check_choice("ego_relative", self.ego_relative, (True, False))
         check_int("n_vehicles", self.n_vehicles, min_value=1)
         check_int("n_features", self.n_features, min_value=2)
         check_int("d_model", self.d_model, min_value=4)
@@ -110,7 +112,7 @@ class GrounderTransformer(_Base):
     def __init__(self, cfg: GrounderConfig):
         super().__init__(cfg)
         d = cfg.d_model
-        self.vehicle_in = nn.Linear(cfg.n_features - 1, d)
+        self.vehicle_in = nn.Linear((cfg.n_features - 1) * (2 if cfg.ego_relative else 1), d)
         self.vehicle_type = nn.Embedding(2, d)  # 0 = ego, 1 = other
         self.action_tokens = nn.Embedding(N_ACTIONS, d)
         layer = nn.TransformerEncoderLayer(d, cfg.n_heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
@@ -127,7 +129,10 @@ class GrounderTransformer(_Base):
         obs = observation.reshape(-1, *observation.shape[-2:])
         present = obs[..., 0] > 0.5
         present[:, 0] = True  # the ego is always there
-        tokens = self.vehicle_in(obs[..., 1:]) + self.vehicle_type(self.types)
+        feats = obs[..., 1:]
+        if self.cfg.ego_relative:  # highway-env observes the ego in the world frame; others per scenario
+            feats = torch.cat([feats, feats - feats[:, :1]], -1)
+        tokens = self.vehicle_in(feats) + self.vehicle_type(self.types)
         actions = self.action_tokens.weight.expand(obs.shape[0], -1, -1)
         x = torch.cat([actions, tokens], dim=1)
         pad = torch.cat([torch.zeros(obs.shape[0], N_ACTIONS, dtype=torch.bool, device=obs.device), ~present], 1)
@@ -160,17 +165,45 @@ def build_grounder(cfg: GrounderConfig) -> _Base:
     return GrounderTransformer(cfg) if cfg.arch == "transformer" else GrounderMLP(cfg)
 
 
-def grounder_loss(model: _Base, observation: torch.Tensor, effects: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Multi-task loss: MSE on standardised reward/energy/comfort + BCE on the crash logit.
+def psi_standardized(z: torch.Tensor, crash: torch.Tensor) -> torch.Tensor:
+    """psi (``gapl.utility.psi``) of standardised effects ``z [..., 4]`` with crash probability ``crash [...]``.
 
-    Returns ``(total, per_dimension [4])``.
+    Reward, energy and comfort in ``z`` are already ``Nor(o)`` (the grounder's own statistics, the
+    ones psi uses downstream), so this equals ``psi`` of the de-normalised effects exactly.
+    """
+    from gapl.utility import UTILITY_WEIGHTS
+
+    w_p, w_e, w_c = UTILITY_WEIGHTS
+    return z[..., 0] - w_p * crash - w_e * z[..., 2] - w_c * z[..., 3]
+
+
+def grounder_loss(model: _Base, observation: torch.Tensor, effects: torch.Tensor,
+                  psi_weight: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Multi-task loss: MSE on standardised reward/energy/comfort + BCE on the crash logit, plus
+    ``psi_weight`` times the **centred-utility loss** (the advice term, below).
+
+    The centred-utility loss is the MSE between predicted and target ``psi(o[a]) - mean_b psi(o[b])``
+    over the 5 actions of each state, divided by ``w_P^2 = 400`` (so a wrong crash difference of 1
+    costs 1). It trains exactly the quantity the shaped reward uses (``utility_baseline=actions``)
+    and the advice is read from (which action is best in a state): the per-effect losses weigh
+    the between-state spread of each effect, which is mostly not what separates the actions of one
+    state. psi is linear in the effects for fixed statistics, so with K = 1 targets the regression
+    target's conditional mean is the psi of the mean effects, as for the effect heads.
+
+    Returns ``(total, per_dimension [4])`` (the per-effect terms, without the advice term).
     """
     z = model.raw(observation)
     target = model.normalize_targets(effects)
     mse = ((z[..., REGRESSED] - target[..., REGRESSED]) ** 2).flatten(0, -2).mean(0)
     bce = nn.functional.binary_cross_entropy_with_logits(z[..., CRASH], effects[..., CRASH].clamp(0, 1))
     per_dim = torch.stack([mse[0], bce, mse[1], mse[2]])
-    return per_dim.sum(), per_dim
+    total = per_dim.sum()
+    if psi_weight > 0:
+        pred = psi_standardized(z, torch.sigmoid(z[..., CRASH]))
+        true = psi_standardized(target, effects[..., CRASH].clamp(0, 1))
+        diff = (pred - pred.mean(-1, keepdim=True)) - (true - true.mean(-1, keepdim=True))
+        total = total + psi_weight * (diff**2).mean() / 400.0
+    return total, per_dim
 
 
 def config_dict(cfg: GrounderConfig) -> dict:

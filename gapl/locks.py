@@ -37,20 +37,23 @@ class DirLock:
     Args:
         directory: the directory to lock; ``<directory>/.lock`` is the lock file.
         what: how the error names the directory (e.g. ``"run directory (out=)"``).
+        name: the lock file's name in ``directory``; two locks of one directory with different
+            names are independent (a cell runner and the run it starts).
 
     Raises:
         LockedError: on ``__enter__`` when another process holds the lock; the message names the
             directory and the holder (pid, host, start time, command).
     """
 
-    def __init__(self, directory: str | os.PathLike, what: str = "directory"):
+    def __init__(self, directory: str | os.PathLike, what: str = "directory", name: str = LOCK_NAME):
         self.directory = Path(directory)
         self.what = what
+        self.name = name
         self._fd: int | None = None
 
     @property
     def path(self) -> Path:
-        return self.directory / LOCK_NAME
+        return self.directory / self.name
 
     def acquire(self) -> "DirLock":
         if self._fd is not None:

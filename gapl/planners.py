@@ -351,7 +351,10 @@ class PolicyPlanner(Planner):
         if cfg["scenario"] != scenario:
             raise ConfigError(f"checkpoint {self.checkpoint!r} was trained on scenario={cfg['scenario']!r}, "
                               f"not {scenario!r}")
-        if int(cfg["env"]["vehicles_count"]) != int(vehicles_count) or dict(cfg["env"]["knobs"]) != dict(env_knobs):
+        def dynamics(knobs):  # fast_sim gives bit-identical dynamics: not a difference
+            return {k: v for k, v in dict(knobs).items() if k != "fast_sim"}
+
+        if int(cfg["env"]["vehicles_count"]) != int(vehicles_count) or dynamics(cfg["env"]["knobs"]) != dynamics(env_knobs):
             raise ConfigError(
                 f"checkpoint {self.checkpoint!r} was trained with env.vehicles_count={cfg['env']['vehicles_count']} and "
                 f"env.knobs={dict(cfg['env']['knobs'])}; the evaluation uses env.vehicles_count={vehicles_count} and "

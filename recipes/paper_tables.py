@@ -580,17 +580,12 @@ def _seed_chunks(src: str, dst: str) -> int:
 
 def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
     """Run one cell in this (fresh) process; writes ``<dir>/result.json`` atomically and returns it."""
-    import fcntl
-
     from gapl.io import atomic_write_json
+    from gapl.locks import DirLock
 
     out = Path(spec["dir"])
-    out.mkdir(parents=True, exist_ok=True)
-    lock = open(out / ".lock", "w")
-    try:
-        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        raise RuntimeError(f"cell {spec['key']} is being run by another process ({out / '.lock'})") from None
+    # its own lock file: a training cell's gapl_ppo.run locks the same directory as its run directory
+    lock = DirLock(out, what=f"cell {spec['key']}", name=".cell.lock").acquire()
     atomic_write_json(out / "cell.json", {"key": spec["key"], "config": spec["config"], "command": spec["command"]})
     t0 = time.time()
     cfg = json.loads(json.dumps(spec["config"]))
@@ -615,7 +610,7 @@ def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
               "wall_s": round(time.time() - t0, 1), "finished": _dt.datetime.now().isoformat(timespec="seconds"),
               "result": result}
     atomic_write_json(out / "result.json", record)
-    lock.close()
+    lock.release()
     return {"key": spec["key"], "wall_s": record["wall_s"]}
 
 
