@@ -119,6 +119,21 @@ class Planner:
         c = self.llm.evaluator.counters
         return c.calls, c.steps
 
+    def clear_effects_used(self) -> None:
+        """Forget the effects of the previous decision (call before :meth:`act`; see :meth:`effects_used`)."""
+        for part in (self.llm, getattr(self, "grounder", None)):
+            if part is not None:
+                part.last = None
+
+    def effects_used(self) -> dict[str, Any]:
+        """The effects ``[5, 4]`` this planner computed since :meth:`clear_effects_used`:
+        ``{"llm": ..., "llm_valid": bool, "grounder": ...}`` (None for a source it did not ask), for
+        the video panel (:mod:`gapl.video`)."""
+        llm = getattr(self.llm, "last", None)
+        grounder = getattr(getattr(self, "grounder", None), "last", None)
+        return {"llm": None if llm is None else llm[0], "llm_valid": True if llm is None else llm[1],
+                "grounder": grounder}
+
     def describe(self) -> dict[str, Any]:
         """Provenance for outputs: category, LLM backend, checkpoints."""
         out: dict[str, Any] = {"planner": self.name, "category": PLANNER_CATEGORIES.get(self.name)}
@@ -151,7 +166,8 @@ class _LLMEffects:
 
     def effects(self, obs: np.ndarray, info: dict[str, Any]) -> tuple[np.ndarray, bool]:
         eff, valid = self.evaluator.evaluate([self.online_data(obs, info)], self.horizon)
-        return eff[0].astype(np.float64), bool(valid[0])
+        self.last = (eff[0].astype(np.float64), bool(valid[0]))  # Planner.effects_used
+        return self.last
 
     def candidates(self, obs: np.ndarray, info: dict[str, Any], top_k: int) -> np.ndarray:
         """Indices of the LLM's ``top_k`` actions by its reward estimate (all 5 when the answer is invalid)."""
@@ -183,7 +199,8 @@ class _Grounder:
     def effects(self, obs: np.ndarray) -> np.ndarray:
         with self.torch.no_grad():
             out = self.model(self.torch.as_tensor(np.asarray(obs, dtype=np.float32)).unsqueeze(0))[0]
-        return out.numpy().astype(np.float64)
+        self.last = out.numpy().astype(np.float64)  # Planner.effects_used
+        return self.last
 
     def psi(self, effects: np.ndarray) -> np.ndarray:
         from gapl.utility import psi
