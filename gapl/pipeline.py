@@ -14,7 +14,10 @@ wo_distiller   none                env reward only (plain PPO)       none
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
+from dataclasses import dataclass
 from typing import Any
 
 PRESETS = ("gapl", "wo_llm", "wo_sim", "wo_distiller")
@@ -54,13 +57,25 @@ def make_gapl_env(
     env_knobs: dict[str, Any] | None = None,
     seed: int | None = None,
     evaluator=None,
+    batched: str = "parallel",
+    reward_stages: bool = True,
 ):
     """The transformed env of one preset: ``ParallelEnv(num_envs)`` (or one env) + the GAPL stages.
 
     Order: LLMEffectTransform, GrounderTransform, DistillerTransform, ShapedRewardTransform,
     the last ``seq_len`` observations stacked as ``observation_stack`` (UnsqueezeTransform + CatFrames), RewardSum of the shaped and the raw reward, StepCounter.
+
+    ``batched``: ``parallel`` (one process per env, ``ParallelEnv``) or ``serial`` (``SerialEnv``: all
+    envs in this process, e.g. inside a collector's worker). ``reward_stages=False`` leaves out
+    DistillerTransform and ShapedRewardTransform (``reward`` stays the env reward, summed into
+    ``("gapl", "episode_env_reward")``): the env side of :class:`TrainingCollection`'s
+    ``multi_sync`` collection, whose :class:`RewardStages` apply them in the main process.
     """
-    from torchrl.envs import CatFrames, Compose, ParallelEnv, RewardSum, StepCounter, TransformedEnv, UnsqueezeTransform
+    from torchrl.envs import (
+        CatFrames, Compose, ParallelEnv, RewardSum, SerialEnv, StepCounter, TransformedEnv, UnsqueezeTransform,
+    )
+
+    from gapl.config import check_choice
 
     from gapl.envs import make_env
     from gapl.transforms import (
@@ -69,7 +84,13 @@ def make_gapl_env(
 
     knobs = dict(vehicles_count=vehicles_count, **(env_knobs or {}))
     create = functools.partial(make_env, scenario, **knobs)
-    base = ParallelEnv(num_envs, create, use_buffers=False) if num_envs > 1 else create()
+    check_choice("batched", batched, ("parallel", "serial"))
+    if num_envs == 1:
+        base = create()
+    elif batched == "parallel":
+        base = ParallelEnv(num_envs, create, use_buffers=False)
+    else:
+        base = SerialEnv(num_envs, create)
     if seed is not None:
         base.set_seed(seed)
     w_llm, w_gro, w_env = preset_weights(preset, *weights)
@@ -79,7 +100,9 @@ def make_gapl_env(
                                          evaluator=evaluator))
     if preset in ("gapl", "wo_llm"):
         stages.append(GrounderTransform(grounder_checkpoint, scenario=scenario, n_vehicles=vehicles_count))
-    if preset != "wo_distiller":
+    if preset != "wo_distiller" and not reward_stages:  # the env reward, summed as in the full stack
+        sums = RewardSum(in_keys=["reward"], out_keys=[("gapl", "episode_env_reward")])
+    elif preset != "wo_distiller":
         mode = {"gapl": "distill", "wo_llm": "gro_only", "wo_sim": "llm_only"}[preset]
         stages.append(DistillerTransform(distiller, alpha=alpha, reward_norm=reward_norm, mode=mode,
                                          baseline=utility_baseline, env_reward_norm=env_reward_norm,
@@ -104,10 +127,12 @@ i.e. the identity."""
 
 
 def make_gapl_env_from_config(cfg: dict[str, Any], grounder_checkpoint, distiller, reward_norm, evaluator, *,
-                              num_envs: int, seed: int | None, update_reward_norm: bool = True):
+                              num_envs: int, seed: int | None, update_reward_norm: bool = True,
+                              batched: str = "parallel", reward_stages: bool = True):
     """:func:`make_gapl_env` from a ``recipes/gapl_ppo.py`` config (its ``decision``, ``warmup``, ``ppo`` and
     ``env`` groups): the env of training (``update_reward_norm=True``), of the recipe's evaluation and of
-    shaped-return replays (``False``: ``Nor(r_env)`` frozen)."""
+    shaped-return replays (``False``: ``Nor(r_env)`` frozen). ``batched``, ``reward_stages``: as in
+    :func:`make_gapl_env`."""
     d = cfg["decision"]
     return make_gapl_env(
         cfg["scenario"], preset=cfg["preset"], num_envs=num_envs,
@@ -117,4 +142,271 @@ def make_gapl_env_from_config(cfg: dict[str, Any], grounder_checkpoint, distille
         weights=(d["w_llm"], d["w_gro"], d["w_env"]),
         top_n=d["top_n"], horizon=cfg["warmup"]["horizon"], seq_len=cfg["ppo"]["seq_len"],
         vehicles_count=cfg["env"]["vehicles_count"], env_knobs=dict(cfg["env"]["knobs"]), seed=seed,
-        evaluator=evaluator)
+        evaluator=evaluator, batched=batched, reward_stages=reward_stages)
+
+
+COLLECTOR_KINDS = ("multi_sync", "single")
+"""``collector.kind`` of ``recipes/gapl_ppo.py`` (see :class:`TrainingCollection`)."""
+
+
+@dataclass(frozen=True)
+class CollectorConfig:
+    """``collector:`` of ``recipes/config/gapl_ppo.yaml`` (the defaults live there).
+
+    Attributes:
+        kind: ``multi_sync``: TorchRL ``MultiSyncCollector``, ``workers`` processes that each step
+            ``ppo.num_envs / workers`` envs (a ``SerialEnv``) through the env-side stages (LLM,
+            grounder, frame stack) with their own copy of the policy, synced before every batch;
+            ``single``: one ``Collector`` in the main process over ``ParallelEnv(ppo.num_envs)`` and
+            the whole stack. Both are on-policy in the same way (:class:`TrainingCollection`).
+        workers: worker processes of ``multi_sync`` (1..64, a divisor of ``ppo.num_envs``); unused by
+            ``single``.
+    """
+
+    kind: str
+    workers: int
+
+    def __post_init__(self):
+        from gapl.config import check_choice, check_int
+
+        check_choice("collector.kind", self.kind, COLLECTOR_KINDS)
+        check_int("collector.workers", self.workers, min_value=1, max_value=64)
+
+    def check(self, num_envs: int) -> None:
+        """Raise ``ConfigError`` unless ``workers`` divides ``ppo.num_envs`` (``multi_sync``)."""
+        from gapl.config import ConfigError
+
+        if self.kind == "multi_sync" and (self.workers > num_envs or num_envs % self.workers):
+            raise ConfigError(f"collector.workers={self.workers} must divide ppo.num_envs={num_envs} (each worker "
+                              "steps the same number of envs); allowed: the divisors of ppo.num_envs, or "
+                              "collector.kind=single")
+
+
+class RewardStages:
+    """DistillerTransform and ShapedRewardTransform applied to collected batches in the main process.
+
+    A batch ``[num_envs, T]`` of the ``multi_sync`` env side (``reward`` = env reward) is processed step
+    by step in time order, all envs of a step together, exactly as the two transforms would have
+    run inside the env: the same ``Nor(r_env)`` updates in the same order, the distiller's current
+    weights (it changes only in the update, between batches). Writes ``("next", "reward")`` (the
+    shaped reward), ``("next", "gapl", "env_reward")``, ``u_llm``, ``u_gro`` and ``episode_reward``
+    (root and next; the running sum of the shaped reward, restarted where ``step_count`` is 0,
+    carried across batches), i.e. the keys the ``single`` collection's batches have.
+    """
+
+    def __init__(self, cfg: dict[str, Any], distiller, reward_norm, update_reward_norm: bool = True):
+        from gapl.transforms import DistillerTransform, ShapedRewardTransform
+
+        d, preset = cfg["decision"], cfg["preset"]
+        w_llm, w_gro, w_env = preset_weights(preset, d["w_llm"], d["w_gro"], d["w_env"])
+        mode = {"gapl": "distill", "wo_llm": "gro_only", "wo_sim": "llm_only"}[preset]
+        self.distill = DistillerTransform(distiller, alpha=d["alpha"], reward_norm=reward_norm, mode=mode,
+                                          baseline=d["utility_baseline"],
+                                          env_reward_norm=d.get("env_reward_norm", LEGACY_ENV_REWARD_NORM),
+                                          update_norm=update_reward_norm)
+        self.shape = ShapedRewardTransform(w_llm=w_llm, w_gro=w_gro, w_env=w_env)
+        self._episode = None  # [num_envs, 1] shaped return so far of each env's running episode
+
+    def __call__(self, batch):
+        import torch
+        from tensordict import TensorDict
+
+        from gapl.transforms import ENV_REWARD_KEY, U_GRO_KEY, U_LLM_KEY
+
+        n, steps = batch.shape
+        root_keys = [k for k in ("action", *self.distill.in_keys[:2], ("gapl", "llm_valid"))
+                     if k in batch.keys(True)]
+        outs = []
+        for t in range(steps):
+            root = batch[:, t].select(*root_keys)
+            nxt = TensorDict({"reward": batch["next", "reward"][:, t]}, [n])
+            self.distill._step(root, nxt)
+            self.shape._step(root, nxt)
+            outs.append(nxt)
+        out = torch.stack(outs, dim=1)
+        if self._episode is None:
+            self._episode = torch.zeros(n, 1, dtype=out["reward"].dtype)
+        starts = batch["step_count"].reshape(n, steps) == 0
+        before, after = [], []
+        for t in range(steps):
+            prev = torch.where(starts[:, t:t + 1], torch.zeros_like(self._episode), self._episode)
+            self._episode = prev + out["reward"][:, t]
+            before.append(prev)
+            after.append(self._episode)
+        for key in ("reward", ENV_REWARD_KEY, U_LLM_KEY, U_GRO_KEY):
+            batch.set(("next", *((key,) if isinstance(key, str) else key)), out.get(key))
+        batch.set("episode_reward", torch.stack(before, dim=1))
+        batch.set(("next", "episode_reward"), torch.stack(after, dim=1))
+        return batch
+
+
+def _counter_fields() -> tuple[str, ...]:
+    """The :class:`gapl.llm.evaluator.LLMCounters` fields a ``multi_sync`` worker reports to the main process."""
+    from dataclasses import fields
+
+    from gapl.llm.evaluator import LLMCounters
+
+    return tuple(f.name for f in fields(LLMCounters))
+
+
+class _WorkerEnv:
+    """Picklable factory of one ``multi_sync`` worker's env: ``SerialEnv`` of its envs + the env-side
+    stages; its LLM evaluator writes its counters into row ``row`` of the float64 memmap ``counters``
+    after every ``evaluate`` (the main process adds them up between batches, when workers are idle)."""
+
+    def __init__(self, cfg: dict[str, Any], grounder_checkpoint, num_envs: int, seed: int | None,
+                 counters: str | None, row: int, n_rows: int):
+        self.cfg, self.grounder_checkpoint, self.num_envs, self.seed = cfg, grounder_checkpoint, num_envs, seed
+        self.counters, self.row, self.n_rows = counters, row, n_rows
+
+    def __call__(self):
+        import dataclasses
+
+        import numpy as np
+
+        evaluator = None
+        if self.counters is not None:
+            from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+
+            table = np.memmap(self.counters, dtype=np.float64, mode="r+", shape=(self.n_rows, len(_counter_fields())))
+            # the failure-ratio check runs in the main process over each batch's states (TrainingCollection)
+            evaluator = LLMEffectEvaluator(dataclasses.replace(LLMConfig(**self.cfg["llm"]), max_failure_ratio=1.0))
+            evaluate, row = evaluator.evaluate, self.row
+
+            def evaluate_and_report(online_data, horizon):
+                try:
+                    return evaluate(online_data, horizon)
+                finally:
+                    c = evaluator.counters
+                    table[row] = [float(getattr(c, f)) for f in _counter_fields()]
+                    table.flush()
+
+            evaluator.evaluate = evaluate_and_report
+        return make_gapl_env_from_config(self.cfg, self.grounder_checkpoint, None, None, evaluator,
+                                         num_envs=self.num_envs, seed=self.seed, batched="serial", reward_stages=False)
+
+
+class TrainingCollection:
+    """How ``recipes/gapl_ppo.py`` collects its training batches (``collector.kind``).
+
+    Both kinds are on-policy in the same way: a batch of ``ppo.frames_per_batch`` frames
+    (``ppo.num_envs`` envs x ``frames_per_batch / num_envs`` steps) is collected with the current
+    policy, the PPO update runs on it while no env steps, and the next batch starts from the
+    updated weights (``multi_sync``: ``MultiSyncCollector(update_at_each_batch=True)`` copies the
+    weights into every worker before it is told to collect). Episodes run on across batches in both.
+
+    * ``single``: ``Collector`` over :func:`make_gapl_env_from_config` (``ParallelEnv``, all stages in
+      the main process; one pipe round trip per step and env).
+    * ``multi_sync``: ``workers`` processes, each with ``num_envs / workers`` envs in a ``SerialEnv``,
+      the env-side stages (LLM stage with its own evaluator and cache connection, grounder, frame
+      stack, step counter) and a policy copy: no IPC per step, one transfer per batch; the stages of
+      both cores run at once. The reward-side stages (distiller, shaped reward: they depend on the
+      distiller being trained and on ``Nor(r_env)``'s running statistics) run in the main process
+      on each batch (:class:`RewardStages`). The LLM counters of the workers are added to the main
+      evaluator's after each batch; ``llm.max_failure_ratio`` is checked then, over the batch's states.
+
+    Attributes:
+        env: an env with the training specs (``single``: the training env itself).
+    """
+
+    def __init__(self, cfg: dict[str, Any], grounder_checkpoint, distiller, reward_norm, evaluator, *,
+                 collector: CollectorConfig, seed: int | None):
+        collector.check(cfg["ppo"]["num_envs"])
+        self.cfg, self.kind, self.evaluator = cfg, collector.kind, evaluator
+        self.num_envs, self.workers = cfg["ppo"]["num_envs"], collector.workers
+        self._collector = None
+        self._counters_path = None
+        self.reward_stages = None
+        if self.kind == "single":
+            self.env = make_gapl_env_from_config(cfg, grounder_checkpoint, distiller, reward_norm, evaluator,
+                                                 num_envs=self.num_envs, seed=seed)
+            return
+        import tempfile
+
+        import numpy as np
+
+        if evaluator is not None:
+            fd, self._counters_path = tempfile.mkstemp(prefix="gapl-llm-counters-", suffix=".f64")
+            os.close(fd)
+            np.memmap(self._counters_path, dtype=np.float64, mode="w+",
+                      shape=(self.workers, len(_counter_fields()))).flush()
+            self._base = {f: getattr(evaluator.counters, f) for f in _counter_fields()}
+        per = self.num_envs // self.workers
+        self._factories = [
+            _WorkerEnv(cfg, grounder_checkpoint, per, None if seed is None else seed + 10_007 * i,
+                       self._counters_path, i, self.workers) for i in range(self.workers)]
+        # the specs (policy construction) from one env of the env side, built here and never stepped
+        self.env = make_gapl_env_from_config(cfg, grounder_checkpoint, None, None, evaluator, num_envs=1,
+                                             seed=None, batched="serial", reward_stages=False)
+        if cfg["preset"] != "wo_distiller":
+            self.reward_stages = RewardStages(cfg, distiller, reward_norm)
+
+    def probe(self):
+        """A tensordict to run the policy on once before training (its shapes; no LLM call for ``multi_sync``)."""
+        if self.kind == "single":
+            return self.env.reset()
+        return self.env.fake_tensordict()
+
+    def collector(self, policy, frames_per_batch: int, total_frames: int):
+        """The TorchRL collector of ``total_frames`` frames in batches of ``frames_per_batch``."""
+        if self.kind == "single":
+            from torchrl.collectors import Collector
+
+            self._collector = Collector(self.env, policy, frames_per_batch=frames_per_batch,
+                                        total_frames=total_frames, auto_register_policy_transforms=False)
+        else:
+            from torchrl.collectors import MultiSyncCollector
+
+            self.env.close()
+            self._collector = MultiSyncCollector(self._factories, policy, frames_per_batch=frames_per_batch,
+                                                 total_frames=total_frames, cat_results=0, update_at_each_batch=True,
+                                                 auto_register_policy_transforms=False)
+        return self._collector
+
+    def postprocess(self, batch):
+        """The batch as training reads it: reward stages applied, LLM counters gathered (``multi_sync``)."""
+        if self.kind == "single":
+            return batch
+        if batch.ndim == 1:  # one env per worker: [workers * T], each worker's steps in a row
+            batch = batch.reshape(self.num_envs, -1)
+        if self.reward_stages is not None:
+            batch = self.reward_stages(batch)
+        if self.evaluator is not None:
+            self._gather_counters()
+            from gapl.transforms import LLM_VALID_KEY
+
+            valid = batch[LLM_VALID_KEY].reshape(self.num_envs, -1)
+            self.evaluator._recent.extend((~valid).T.reshape(-1).tolist())  # time order, all envs of a step
+            self.evaluator._check_failure_ratio()
+        return batch
+
+    def _gather_counters(self) -> None:
+        import numpy as np
+
+        table = np.fromfile(self._counters_path, dtype=np.float64).reshape(self.workers, len(_counter_fields()))
+        counters, budget = self.evaluator.counters, getattr(self.evaluator, "budget", None)
+        calls, cost = counters.calls, counters.cost_usd
+        for j, f in enumerate(_counter_fields()):
+            base = self._base[f]
+            setattr(counters, f, type(base)(base + table[:, j].sum()))
+        if budget is not None:  # the run's spending (no cap with multi_sync: validated by the recipe)
+            budget.calls += counters.calls - calls
+            budget.add_cost(counters.cost_usd - cost)
+
+    @property
+    def is_closed(self) -> bool:
+        return self._collector is None and self.env.is_closed
+
+    def close(self) -> None:
+        """Shut the collector (and its workers) down and close the envs; idempotent."""
+        if self._collector is not None:
+            self._collector.shutdown()
+            self._collector = None
+            if self.kind == "multi_sync" and self.evaluator is not None:
+                self._gather_counters()
+        if not self.env.is_closed:
+            self.env.close()
+        if self._counters_path is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self._counters_path)
+            self._counters_path = None
