@@ -10,6 +10,12 @@
 * :func:`save_grounder` / :func:`load_grounder`: a checkpoint carries the model config, its
   normalisation (buffers), the scenario, the observation features and data provenance, and a
   load that does not match what the caller expects fails with a clear error.
+
+Damaged files: :func:`load_grounder` and :func:`load_train_state` check every member's zip CRC
+(``torch.load`` itself does not: a flipped byte in a tensor loads silently) and turn any read
+error (truncated, garbage, not a zip) into :class:`GrounderFileError` naming the file and what to
+do. A training state that cannot be read makes ``train_grounder(resume=True)`` start over with a
+warning; the recipes retrain a damaged ``grounder.pt`` from the (intact) warm-up data.
 """
 
 from __future__ import annotations
@@ -17,8 +23,10 @@ from __future__ import annotations
 import copy
 import hashlib
 import io
+import logging
 import math
 import os
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +41,26 @@ from gapl.io import atomic_write_bytes, package_versions, remove_stale_temps
 
 CHECKPOINT_FORMAT = "gapl-grounder-v1"
 TRAIN_STATE_FORMAT = "gapl-grounder-train-state-v1"
+
+log = logging.getLogger("gapl.grounder")
+
+
+class GrounderFileError(ConfigError):
+    """A grounder checkpoint or training state cannot be read (truncated, overwritten, not a torch
+    file); the message names the file and what to do."""
+
+
+def _read_torch_file(path: str | os.PathLike, what: str, fix: str) -> Any:
+    """``torch.load`` after checking every zip member's CRC; any failure is a :class:`GrounderFileError`."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+        if bad is not None:
+            raise ValueError(f"member {bad!r} fails its CRC check")
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # BadZipFile, UnpicklingError, EOFError, RuntimeError from the zip reader, ...
+        raise GrounderFileError(f"{what} {str(path)!r} cannot be read, it is truncated or damaged "
+                                f"({type(err).__name__}: {err}); {fix}") from None
 
 
 @dataclass(frozen=True)
@@ -97,8 +125,12 @@ def _fingerprint(tensors, model_cfg: GrounderConfig, cfg: TrainConfig) -> str:
 
 
 def load_train_state(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a training state written by :func:`train_grounder` (``checkpoint=``)."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    """Read a training state written by :func:`train_grounder` (``checkpoint=``).
+
+    Raises :class:`GrounderFileError` when the file cannot be read and ``ConfigError`` when it is
+    not a training state."""
+    state = _read_torch_file(path, "grounder training state", "delete it (or set resume=false) to start the "
+                             "grounder training over")
     if not isinstance(state, dict) or state.get("format") != TRAIN_STATE_FORMAT:
         raise ConfigError(f"{str(path)!r} is not a grounder training state (format {TRAIN_STATE_FORMAT!r} expected)")
     return state
@@ -139,8 +171,8 @@ def train_grounder(
     fingerprint = _fingerprint((obs_train, eff_train, obs_val, eff_val), model_cfg, cfg) if checkpoint else None
     if checkpoint is not None:
         remove_stale_temps(checkpoint)  # left by a kill during a save
-    if checkpoint is not None and resume and Path(checkpoint).exists():
-        state = load_train_state(checkpoint)
+    if checkpoint is not None and resume and Path(checkpoint).exists() \
+            and (state := _resumable_state(checkpoint)) is not None:
         if state["fingerprint"] != fingerprint:
             raise ConfigError(
                 f"resume: the grounder training state {str(checkpoint)!r} was written for other data or another "
@@ -198,6 +230,15 @@ def train_grounder(
     history["best_val"] = best
     history["epochs_run"] = len(history["epoch"])
     return model, history
+
+
+def _resumable_state(path: str | os.PathLike) -> dict[str, Any] | None:
+    """The training state to resume from, or ``None`` (with a warning) when the file cannot be read."""
+    try:
+        return load_train_state(path)
+    except GrounderFileError as err:
+        log.warning("%s -- starting the grounder training over", err)
+        return None
 
 
 def plot_training_curves(history: dict, path: str | os.PathLike, title: str) -> None:
@@ -290,13 +331,15 @@ def load_grounder(
 ):
     """Load a checkpoint; returns ``(model in eval mode, meta)``.
 
-    Raises ``FileNotFoundError`` for a missing file and ``ConfigError`` when the checkpoint was
-    trained for another scenario, another number of vehicles ``N`` or another feature set.
+    Raises ``FileNotFoundError`` for a missing file, :class:`GrounderFileError` for a file that
+    cannot be read, and ``ConfigError`` when the checkpoint was trained for another scenario,
+    another number of vehicles ``N`` or another feature set.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"grounder checkpoint {str(path)!r} does not exist (train one with recipes/train_grounder.py)")
-    payload = torch.load(path, map_location="cpu", weights_only=False)
+    payload = _read_torch_file(path, "grounder checkpoint", "delete it and train it again (recipes/train_grounder.py, "
+                               "or rerun recipes/gapl_ppo.py: it retrains the grounder from the warm-up data)")
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(f"{str(path)!r} is not a gapl grounder checkpoint (format {CHECKPOINT_FORMAT!r} expected)")
     cfg = GrounderConfig(**payload["model_config"])

@@ -11,7 +11,26 @@ skipping the chunks on disk, losing at most the episodes that were in flight and
 duplicating one. When the first episodes cover the requested number of states, they are
 concatenated in episode order, truncated to exactly ``ceil(samples / 5)`` states and written as
 a memory-mapped TensorDict in ``<out>/data`` together with ``<out>/meta.json`` (config, package
-versions, counts, timing).
+versions, counts, timing, and the size and SHA-256 of every file under ``data/``).
+
+Integrity: :func:`load_warmup` checks every data file's size and SHA-256 against ``meta.json``
+before it maps them (a truncated or overwritten memmap is never read, and never "repaired" by
+being zero-filled) and raises :class:`WarmupDataError` naming the file and what to do.
+:func:`generate_warmup` runs the same check on an existing dataset and rebuilds a damaged one
+(``meta.json`` or ``data/``) from the chunks. Every chunk is read member by member (each member's
+zip CRC and the shapes are checked) before it is used; a damaged chunk is deleted and its episode
+generated again, which gives the same data (it depends on ``(seed, episode)`` only).
+
+Concurrency: a run that writes (generates, resumes or rebuilds) holds a :class:`gapl.locks.DirLock`
+on ``out``; a second writer gets a ``LockedError`` naming the holder. Reading a finished dataset
+takes no lock.
+
+Interrupts: with ``workers > 1`` the episodes run in a process pool. SIGINT (Ctrl-C) and SIGTERM
+to the main process stop the pool's workers before the main process exits (SIGTERM exits with
+code 143; the finished chunks are kept, rerun to resume). On Linux each worker also asks the
+kernel (``prctl(PR_SET_PDEATHSIG, SIGKILL)``) to kill it when the main process dies, so even a
+``kill -9`` of the main process leaves no worker behind; on other systems that last case is not
+covered.
 
 Dataset format (``load_warmup(out)`` returns it), batch size ``[S]``:
 
@@ -29,12 +48,18 @@ step           [S] i64          decision step within the episode
 from __future__ import annotations
 
 import concurrent.futures as cf
+import hashlib
 import json
+import logging
 import math
 import multiprocessing as mp
 import os
 import shutil
+import signal
+import sys
+import threading
 import time
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,7 +69,24 @@ import numpy as np
 from gapl.actions import N_ACTIONS
 from gapl.config import ConfigError, check_choice, check_int, check_keys
 from gapl.io import atomic_save_npz, atomic_write_json, package_versions, remove_stale_temps
+from gapl.locks import DirLock
 from gapl.rollouts import RolloutConfig, simulate_effects
+
+log = logging.getLogger("gapl.warmup")
+
+FORMAT = "gapl-warmup-v2"  # v2: meta.json lists the size and SHA-256 of every data file
+CHUNK_KEYS = ("observation", "effects", "effects_std", "step")
+DATA_KEYS = ("observation", "effects", "effects_std", "step", "episode")
+
+
+class WarmupDataError(ConfigError):
+    """A warm-up dataset on disk is damaged or incomplete; the message names the file (``problem``)
+    and what to do (``fix``)."""
+
+    def __init__(self, problem: str, fix: str = ""):
+        super().__init__(f"{problem}; {fix}" if fix else problem)  # one argument: the error pickles
+        self.problem, self.fix = problem, fix
+
 
 _ENV_KNOBS = (
     "lanes_count", "vehicles_density", "simulation_frequency", "policy_frequency", "duration", "highway_base",
@@ -149,10 +191,27 @@ def run_episode(cfg: WarmupConfig, episode: int) -> tuple[int, int]:
     return episode, n
 
 
-def _worker_init() -> None:
+def _worker_init(parent_pid: int) -> None:
     import warnings
 
     warnings.filterwarnings("ignore")
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the parent stops us
+    _die_with_parent(parent_pid)
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Linux only: have the kernel SIGKILL this process when its parent dies (``PR_SET_PDEATHSIG``),
+    whatever kills the parent (``kill -9`` included). Elsewhere a no-op."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        if libc.prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0) != 0:
+            log.warning("prctl(PR_SET_PDEATHSIG) failed (errno %d): this worker may outlive its parent",
+                        ctypes.get_errno())
+    if os.getppid() != parent_pid:  # the parent died before the request above
+        os._exit(1)
 
 
 # ---------------------------------------------------------------- main side
@@ -160,23 +219,58 @@ def chunk_path(out: str | os.PathLike, episode: int) -> Path:
     return Path(out) / "chunks" / f"ep{episode:06d}.npz"
 
 
-def _chunks_on_disk(out: str | os.PathLike) -> dict[int, int]:
+def read_chunk(path: str | os.PathLike, vehicles_count: int | None = None) -> dict[str, np.ndarray]:
+    """Read and check one episode chunk: every member's zip CRC, the keys, the shapes and the steps.
+
+    Raises ``ValueError`` saying what is wrong (a damaged or foreign file)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()  # reads every member and checks its CRC-32
+            if bad is not None:
+                raise ValueError(f"member {bad!r} fails its CRC check")
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, zipfile.BadZipFile, EOFError) as err:
+        raise ValueError(f"not a readable npz file ({type(err).__name__}: {err})") from None
+    if sorted(arrays) != sorted(CHUNK_KEYS):
+        raise ValueError(f"members {sorted(arrays)}, expected {sorted(CHUNK_KEYS)}")
+    n = arrays["step"].shape[0] if arrays["step"].ndim == 1 else -1
+    obs, eff, std = arrays["observation"], arrays["effects"], arrays["effects_std"]
+    if n < 1 or obs.ndim != 3 or eff.shape != (n, N_ACTIONS, 4) or std.shape != (n, N_ACTIONS, 4) \
+            or obs.shape[0] != n or (vehicles_count is not None and obs.shape[1] != vehicles_count) \
+            or not np.array_equal(arrays["step"], np.arange(n)):
+        raise ValueError(f"inconsistent shapes {({k: v.shape for k, v in arrays.items()})}")
+    return arrays
+
+
+def _chunks_on_disk(out: str | os.PathLike, vehicles_count: int | None = None) -> tuple[dict[int, int], int]:
+    """``({episode: states}, damaged chunks deleted)``. Every chunk is fully read and checked; a
+    damaged one is deleted so that its episode is generated again (same data: it depends on
+    ``(seed, episode)`` only)."""
     if (Path(out) / "chunks").is_dir():  # before any worker starts: a kill -9 mid-write leaves a temp file
         remove_stale_temps(Path(out) / "chunks", "ep*.npz")
-    found = {}
+    found, redone = {}, 0
     for p in sorted((Path(out) / "chunks").glob("ep*.npz")):
         try:
-            with np.load(p) as z:
-                found[int(p.stem[2:])] = int(z["step"].shape[0])
-        except Exception:  # an unreadable chunk (should not happen: writes are atomic): redo it
+            found[int(p.stem[2:])] = int(read_chunk(p, vehicles_count)["step"].shape[0])
+        except ValueError as err:
+            log.warning("warm-up chunk %s is damaged (%s): deleting it; its episode is generated again", p, err)
             p.unlink()
-    return found
+            redone += 1
+    return found, redone
 
 
 def _check_config_on_disk(cfg: WarmupConfig) -> None:
     path = Path(cfg.out) / "warmup_config.json"
     if path.exists():
-        on_disk = json.loads(path.read_text())
+        try:
+            on_disk = json.loads(path.read_text())
+            if not isinstance(on_disk, dict):
+                raise ValueError(f"a JSON {type(on_disk).__name__}, not an object")
+        except (ValueError, UnicodeDecodeError) as err:
+            raise WarmupDataError(
+                f"{path} cannot be read ({err}); it records the config the chunks in {Path(cfg.out) / 'chunks'} "
+                "were made with", "delete the directory (or use another out) to generate the data again") from None
         if on_disk != json.loads(json.dumps(cfg.identity())):
             diff = sorted(k for k in set(on_disk) | set(cfg.identity()) if on_disk.get(k) != cfg.identity().get(k))
             raise ConfigError(
@@ -188,19 +282,44 @@ def _check_config_on_disk(cfg: WarmupConfig) -> None:
 
 
 def generate_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
-    """Generate (or resume, or reuse) the warm-up dataset described by ``cfg``; returns ``out``."""
+    """Generate (or resume, or reuse) the warm-up dataset described by ``cfg``; returns ``out``.
+
+    An intact finished dataset of the same config is reused without a lock. Otherwise the run
+    holds the lock of ``out`` (``LockedError`` if another process writes there), rebuilds a
+    damaged ``meta.json`` or ``data/`` from the chunks (with a warning), regenerates damaged chunks
+    and the missing episodes, and assembles the dataset.
+    """
+    out = Path(cfg.out)
+    if _finished(cfg):
+        return out
+    with DirLock(out, what="warm-up directory (out=)"):
+        if _finished(cfg, warn=False):  # another process finished it just before we took the lock
+            return out
+        _generate(cfg, progress)
+    return out
+
+
+def _finished(cfg: WarmupConfig, warn: bool = True) -> bool:
+    """True when ``cfg.out`` holds an intact dataset of ``cfg``'s identity and size."""
+    out = Path(cfg.out)
+    if not (out / "meta.json").exists():
+        return False
+    try:
+        _, meta = verify_warmup(out)
+    except (WarmupDataError, FileNotFoundError) as err:
+        if warn:
+            log.warning("%s: rebuilding the dataset from the chunks", getattr(err, "problem", err))
+        return False
+    return meta.get("identity") == json.loads(json.dumps(cfg.identity())) and meta.get("states") == cfg.states
+
+
+def _generate(cfg: WarmupConfig, progress: bool) -> None:
     from tqdm.auto import tqdm
 
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    meta_path = out / "meta.json"
-    if meta_path.exists() and (out / "data").exists():
-        meta = json.loads(meta_path.read_text())
-        if meta.get("identity") == json.loads(json.dumps(cfg.identity())) and meta.get("states") == cfg.states:
-            return out
     _check_config_on_disk(cfg)
     t0 = time.time()
-    done = _chunks_on_disk(out)
+    done, chunks_redone = _chunks_on_disk(out, cfg.vehicles_count)
     resumed_from = sum(done.values())
     need = cfg.states
 
@@ -236,30 +355,83 @@ def generate_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
             bar.update((covered() - before) * N_ACTIONS)
     else:
         ctx = mp.get_context("spawn")
-        with cf.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init) as pool:
+        pool = cf.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init,
+                                      initargs=(os.getpid(),))
+        restore = _exit_on_sigterm()
+        try:
             inflight: dict[cf.Future, int] = {}
-            try:
-                while covered() < need:
-                    while len(inflight) < cfg.workers and want_more(set(inflight.values())):
-                        e = next_missing(set(inflight.values()))
-                        inflight[pool.submit(run_episode, cfg, e)] = e
-                    finished, _ = cf.wait(inflight, return_when=cf.FIRST_COMPLETED)
-                    for fut in finished:
-                        inflight.pop(fut)
-                        e, n = fut.result()
-                        before = covered()
-                        done[e] = n
-                        bar.update((covered() - before) * N_ACTIONS)
-            finally:
-                for fut in inflight:
-                    fut.cancel()
+            while covered() < need:
+                while len(inflight) < cfg.workers and want_more(set(inflight.values())):
+                    e = next_missing(set(inflight.values()))
+                    inflight[pool.submit(run_episode, cfg, e)] = e
+                finished, _ = cf.wait(inflight, return_when=cf.FIRST_COMPLETED)
+                for fut in finished:
+                    inflight.pop(fut)
+                    e, n = fut.result()
+                    before = covered()
+                    done[e] = n
+                    bar.update((covered() - before) * N_ACTIONS)
+        except BaseException:  # SIGINT, SIGTERM (see _exit_on_sigterm), a worker's error: stop the workers now
+            _stop_pool(pool)
+            raise
+        else:
+            pool.shutdown(wait=True)
+        finally:
+            restore()
     bar.close()
     elapsed = time.time() - t0
-    _assemble(cfg, done, elapsed, resumed_from)
-    return out
+    _assemble(cfg, done, elapsed, resumed_from, chunks_redone)
 
 
-def _assemble(cfg: WarmupConfig, done: dict[int, int], elapsed: float, resumed_from: int) -> None:
+def _exit_on_sigterm():
+    """While the pool runs, SIGTERM raises ``SystemExit(143)`` in the main thread (so the pool is
+    stopped and the lock released) instead of killing the process outright. A handler someone else
+    installed, or SIG_IGN, is left alone. Returns a function that restores the previous handler."""
+    if threading.current_thread() is not threading.main_thread() \
+            or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        return lambda: None
+
+    def handler(signum, frame):
+        print("warm-up: stopped by SIGTERM; the finished episodes are kept, rerun to resume", file=sys.stderr)
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _stop_pool(pool: cf.ProcessPoolExecutor) -> None:
+    """Cancel the queued episodes and end the workers at once (the episodes in flight are lost; their
+    chunks were not written). Uses the executor's private ``_processes`` map (stable since 3.2)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in procs:
+        proc.join(5)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(5)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _assemble(cfg: WarmupConfig, done: dict[int, int], elapsed: float, resumed_from: int,
+              chunks_redone: int = 0) -> None:
     import torch
     from tensordict import TensorDict
 
@@ -268,11 +440,11 @@ def _assemble(cfg: WarmupConfig, done: dict[int, int], elapsed: float, resumed_f
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("observation", "effects", "effects_std", "step", "episode")}
     total, e = 0, 0
     while total < need:
-        with np.load(chunk_path(out, e)) as z:
-            take = min(int(z["step"].shape[0]), need - total)
-            for k in ("observation", "effects", "effects_std", "step"):
-                parts[k].append(z[k][:take])
-            parts["episode"].append(np.full(take, e, dtype=np.int64))
+        z = read_chunk(chunk_path(out, e), cfg.vehicles_count)
+        take = min(int(z["step"].shape[0]), need - total)
+        for k in CHUNK_KEYS:
+            parts[k].append(z[k][:take])
+        parts["episode"].append(np.full(take, e, dtype=np.int64))
         total += take
         e += 1
     data = TensorDict(
@@ -282,16 +454,24 @@ def _assemble(cfg: WarmupConfig, done: dict[int, int], elapsed: float, resumed_f
     if tmp.exists():
         shutil.rmtree(tmp)
     data.memmap_(tmp)
+    files = {}
+    for f in sorted(tmp.rglob("*")):
+        if f.is_file():
+            _fsync(f)
+            files[str(Path("data") / f.relative_to(tmp))] = {"bytes": f.stat().st_size, "sha256": _sha256(f)}
+    _fsync(tmp)
     if final.exists():
         shutil.rmtree(final)
-    os.replace(tmp, final)
+    os.replace(tmp, final)  # meta.json (written last) still lists the old files' checksums until it is replaced
     from gapl.envs import FEATURES, scenario_config
 
     env_id, env_config = scenario_config(cfg.scenario, **cfg.env_kwargs())
     atomic_write_json(
         out / "meta.json",
         {
-            "format": "gapl-warmup-v1",
+            "format": FORMAT,
+            "files": files,
+            "chunks_redone_this_run": chunks_redone,
             "identity": cfg.identity(),
             "config": asdict(cfg),
             "env_id": env_id,
@@ -307,12 +487,76 @@ def _assemble(cfg: WarmupConfig, done: dict[int, int], elapsed: float, resumed_f
     )
 
 
-def load_warmup(out: str | os.PathLike):
-    """Load a warm-up dataset: returns ``(TensorDict [S], meta dict)``."""
-    from tensordict import TensorDict
+def verify_warmup(out: str | os.PathLike, legacy_ok: bool = False):
+    """Check a warm-up dataset without mapping it: ``meta.json`` parses, and every file it lists
+    under ``data/`` has the recorded size and SHA-256. Returns ``(files checked, meta)``.
 
+    With ``legacy_ok``, a dataset written without checksums (format ``gapl-warmup-v1``) is accepted
+    after a size check of every memmap against its shape (with a warning); otherwise it is an error.
+    Raises ``FileNotFoundError`` when there is no dataset and :class:`WarmupDataError` naming the
+    damaged file and what to do. Reads each data file once (about as much I/O as loading it)."""
     out = Path(out)
     if not (out / "meta.json").exists() or not (out / "data").exists():
         raise FileNotFoundError(f"no warm-up dataset at {str(out)!r} (expected meta.json and data/)")
-    meta = json.loads((out / "meta.json").read_text())
-    return TensorDict.load_memmap(out / "data"), meta
+    fix = (f"rerun the warm-up with the same settings (recipes/warmup.py or recipes/gapl_ppo.py, out={str(out)!r}): "
+           f"it rebuilds the dataset from the episode chunks in {out / 'chunks'}")
+    try:
+        meta = json.loads((out / "meta.json").read_text())
+        if not isinstance(meta, dict):
+            raise ValueError(f"a JSON {type(meta).__name__}, not an object")
+    except (ValueError, UnicodeDecodeError) as err:
+        raise WarmupDataError(f"warm-up metadata {out / 'meta.json'} cannot be read ({err})", fix) from None
+    files = meta.get("files")
+    if legacy_ok and meta.get("format") == "gapl-warmup-v1":
+        return _check_legacy_sizes(out, fix), meta
+    if meta.get("format") != FORMAT or not isinstance(files, dict) or not files:
+        raise WarmupDataError(f"warm-up metadata {out / 'meta.json'} has format {meta.get('format')!r} without file "
+                              f"checksums ({FORMAT!r} expected)", fix)
+    for name, want in sorted(files.items()):
+        path = out / name
+        if not path.is_file():
+            raise WarmupDataError(f"warm-up data file {path} is missing", fix)
+        size = path.stat().st_size
+        if size != want.get("bytes"):
+            raise WarmupDataError(f"warm-up data file {path} has {size} bytes, {want.get('bytes')} expected "
+                                  "(truncated or overwritten)", fix)
+        if _sha256(path) != want.get("sha256"):
+            raise WarmupDataError(f"warm-up data file {path} does not match its SHA-256 in {out / 'meta.json'} "
+                                  "(overwritten or damaged)", fix)
+    return sorted(files), meta
+
+
+def _check_legacy_sizes(out: Path, fix: str) -> list[str]:
+    """A dataset written without checksums: each memmap's size against the shape and dtype that
+    tensordict recorded in ``data/meta.json`` (catches truncation, not overwritten bytes)."""
+    try:
+        td_meta = json.loads((out / "data" / "meta.json").read_text())
+        expected = {f"data/{k}.memmap": int(np.prod(v["shape"])) * np.dtype(v["dtype"].split(".")[-1]).itemsize
+                    for k, v in td_meta.items() if k in DATA_KEYS}
+    except (OSError, ValueError, TypeError, KeyError, AttributeError, UnicodeDecodeError) as err:
+        raise WarmupDataError(f"warm-up data description {out / 'data' / 'meta.json'} cannot be read ({err})",
+                              fix) from None
+    for name, want in sorted(expected.items()):
+        size = (out / name).stat().st_size if (out / name).is_file() else None
+        if size != want:
+            raise WarmupDataError(f"warm-up data file {out / name} has {size} bytes, {want} expected (truncated "
+                                  "or overwritten)", fix)
+    log.warning("warm-up dataset %s was written without checksums (format 'gapl-warmup-v1'): only the file sizes "
+                "were checked; rerun the warm-up with the same settings to add them", out)
+    return sorted(expected)
+
+
+def load_warmup(out: str | os.PathLike):
+    """Load a warm-up dataset after :func:`verify_warmup`: returns ``(TensorDict [S], meta dict)``.
+
+    A dataset written without checksums (``gapl-warmup-v1``) loads after a size check, with a warning."""
+    from tensordict import TensorDict
+
+    out = Path(out)
+    _, meta = verify_warmup(out, legacy_ok=True)
+    data = TensorDict.load_memmap(out / "data")
+    if tuple(data.batch_size) != (meta.get("states"),) or sorted(data.keys()) != sorted(DATA_KEYS):
+        raise WarmupDataError(f"warm-up data in {out / 'data'} has batch size {list(data.batch_size)} and keys "
+                              f"{sorted(data.keys())}, not [{meta.get('states')}] and {sorted(DATA_KEYS)} as "
+                              f"{out / 'meta.json'} says", "rerun the warm-up with the same settings to rebuild it")
+    return data, meta

@@ -39,29 +39,46 @@ def stage_grounder(cfg: dict, data, meta) -> Path:
     from gapl.envs import FEATURES
     from gapl.grounder import GrounderConfig
     from gapl.grounder_train import (
-        TrainConfig, effect_metrics, load_grounder, plot_training_curves, predict, save_grounder, split_by_episode,
-        train_grounder,
+        GrounderFileError, TrainConfig, effect_metrics, load_grounder, plot_training_curves, predict, save_grounder,
+        split_by_episode, train_grounder,
     )
+    from gapl.locks import DirLock
 
     g = cfg["grounder"]
     out = Path(g["out"])
     ckpt = out / "grounder.pt"
     tcfg = TrainConfig(lr=g["lr"], max_epochs=g["max_epochs"], patience=g["patience"])
-    if ckpt.exists():
-        _, old = load_grounder(ckpt, scenario=cfg["scenario"], n_vehicles=cfg["env"]["vehicles_count"])
-        if old.get("data_identity") == meta["identity"] and old.get("data_states") == meta["states"] \
-                and old.get("train_config") == json.loads(json.dumps(tcfg.__dict__)):
+
+    def reusable(warn: bool) -> bool:  # a readable grounder.pt of this data and config (a damaged one is retrained)
+        if not ckpt.exists():
+            return False
+        try:
+            _, old = load_grounder(ckpt, scenario=cfg["scenario"], n_vehicles=cfg["env"]["vehicles_count"])
+        except GrounderFileError as err:
+            if warn:
+                import logging
+
+                logging.getLogger("gapl.gapl_ppo").warning("%s -- retraining it from the warm-up data", err)
+            return False
+        return old.get("data_identity") == meta["identity"] and old.get("data_states") == meta["states"] \
+            and old.get("train_config") == json.loads(json.dumps(tcfg.__dict__))
+
+    if reusable(warn=True):  # a finished grounder is read without the lock
+        return ckpt
+    with DirLock(out, what="grounder directory (grounder.out=)"):
+        if reusable(warn=False):  # another run finished it just before we took the lock
             return ckpt
-    data = data.to_tensordict()
-    obs, eff = data["observation"], data["effects"]
-    tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
-    mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2])
-    model, hist = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, progress=cfg["progress"],
-                                 checkpoint=out / "train_state.pt", resume=cfg["resume"])
-    metrics = effect_metrics(predict(model, obs[va]).numpy(), eff[va].numpy())
-    save_grounder(ckpt, model, {"scenario": cfg["scenario"], "features": list(FEATURES), "data_identity": meta["identity"],
-                                "data_states": meta["states"], "train_config": tcfg.__dict__, "val_metrics": metrics})
-    plot_training_curves(hist, out / "curves.png", f"grounder on {cfg['scenario']}")
+        data = data.to_tensordict()
+        obs, eff = data["observation"], data["effects"]
+        tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
+        mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2])
+        model, hist = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, progress=cfg["progress"],
+                                     checkpoint=out / "train_state.pt", resume=cfg["resume"])
+        metrics = effect_metrics(predict(model, obs[va]).numpy(), eff[va].numpy())
+        save_grounder(ckpt, model, {"scenario": cfg["scenario"], "features": list(FEATURES),
+                                    "data_identity": meta["identity"], "data_states": meta["states"],
+                                    "train_config": tcfg.__dict__, "val_metrics": metrics})
+        plot_training_curves(hist, out / "curves.png", f"grounder on {cfg['scenario']}")
     return ckpt
 
 

@@ -7,7 +7,11 @@ validation loss of the four effect dimensions) and TorchRL CSV logs.
 
 The whole training state is written atomically to ``out/train_state.pt`` after every epoch; after
 a kill, rerun with ``resume=true`` to continue from the last finished epoch (the result is the
-same model an uninterrupted run gives). The config is validated before any data is read.
+same model an uninterrupted run gives). A ``train_state.pt`` that cannot be read (truncated,
+overwritten) is reported and the training starts over; ``grounder.pt`` is always written anew from
+the training result, so a damaged one is replaced. The config is validated before any data is
+read, the warm-up data is checked against its checksums (``gapl.warmup.load_warmup``), and ``out``
+is locked while the run writes there (a second run on it stops with an error naming the holder).
 """
 
 from __future__ import annotations
@@ -64,6 +68,17 @@ def validate(cfg: dict):
 def run(cfg: dict) -> dict:
     tcfg, model_kwargs = validate(cfg)  # before any data is read
 
+    from gapl.locks import DirLock
+    from gapl.warmup import load_warmup
+
+    data, meta = load_warmup(cfg["data"])  # verified against its checksums; a finished dataset needs no lock
+    if meta["config"]["scenario"] != cfg["scenario"]:
+        raise ValueError(f"scenario={cfg['scenario']!r} but the dataset at {cfg['data']!r} is {meta['config']['scenario']!r}")
+    with DirLock(cfg["out"], what="grounder directory (out=)"):
+        return _train_and_save(cfg, tcfg, model_kwargs, data, meta)
+
+
+def _train_and_save(cfg: dict, tcfg, model_kwargs: dict, data, meta) -> dict:
     from torchrl.record.loggers import CSVLogger
 
     from gapl.envs import FEATURES
@@ -71,11 +86,7 @@ def run(cfg: dict) -> dict:
     from gapl.grounder_train import effect_metrics, plot_training_curves, predict, save_grounder, split_by_episode, \
         train_grounder
     from gapl.io import atomic_write_json
-    from gapl.warmup import load_warmup
 
-    data, meta = load_warmup(cfg["data"])
-    if meta["config"]["scenario"] != cfg["scenario"]:
-        raise ValueError(f"scenario={cfg['scenario']!r} but the dataset at {cfg['data']!r} is {meta['config']['scenario']!r}")
     data = data.to_tensordict()  # into memory: the warm-up set is small
     obs, eff = data["observation"], data["effects"]
     tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)

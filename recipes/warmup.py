@@ -3,7 +3,9 @@
 A uniform random policy visits states; each state gets o^SIM for all 5 actions from stochastic
 simulator rollouts (see ``gapl/warmup.py``). Runs on ``workers`` processes, shows a tqdm bar with
 samples/s and ETA, checkpoints every finished episode, and resumes after a kill: rerun the same
-command.
+command. A damaged dataset (``meta.json`` or a file under ``data/``, found by its checksum) is
+rebuilt from the chunks, a damaged chunk is generated again; Ctrl-C (exit 130) and SIGTERM (exit
+143) stop the worker processes too. Errors print as ``error: ...`` with exit code 2.
 """
 
 from __future__ import annotations
@@ -33,8 +35,16 @@ def main(cfg: DictConfig) -> None:
     except (ConfigError, TypeError) as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
-    out = generate_warmup(wcfg, progress=bool(progress))
-    data, meta = load_warmup(out)
+    try:
+        out = generate_warmup(wcfg, progress=bool(progress))
+        data, meta = load_warmup(out)
+    except ConfigError as err:  # a damaged dataset that could not be rebuilt, another writer's lock
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("warm-up: interrupted; the finished episodes are kept, rerun the same command to resume",
+              file=sys.stderr)
+        sys.exit(130)
     print(
         f"warm-up {meta['config']['scenario']}: {meta['states']} states x 5 actions = {meta['samples']} samples, "
         f"{meta['episodes']} episodes, {meta['seconds_this_run']} s this run -> {os.path.abspath(out)}"
