@@ -27,7 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-TOP_LEVEL_KEYS = ("data", "scenario", "out", "limit_samples", "model", "train", "progress", "resume")
+TOP_LEVEL_KEYS = ("data", "scenario", "out", "limit_samples", "model", "train", "progress", "resume", "logger")
 DATA_SHAPE_FIELDS = ("n_vehicles", "n_features")  # taken from the dataset, not from the config
 
 
@@ -48,6 +48,9 @@ def validate(cfg: dict):
         check_int("limit_samples", cfg["limit_samples"], min_value=1)
     check_choice("progress", cfg.get("progress", True), (True, False))
     check_choice("resume", cfg.get("resume", False), (True, False))
+    from gapl.loggers import check_logger
+
+    check_logger(cfg.get("logger", "csv"))  # a missing optional package stops here, before any data is read
     sections = {"model": [f.name for f in dataclasses.fields(GrounderConfig) if f.name not in DATA_SHAPE_FIELDS],
                 "train": [f.name for f in dataclasses.fields(TrainConfig)]}
     for section, allowed in sections.items():
@@ -79,8 +82,6 @@ def run(cfg: dict) -> dict:
 
 
 def _train_and_save(cfg: dict, tcfg, model_kwargs: dict, data, meta) -> dict:
-    from torchrl.record.loggers import CSVLogger
-
     from gapl.envs import FEATURES
     from gapl.grounder import GrounderConfig
     from gapl.grounder_train import effect_metrics, plot_training_curves, predict, save_grounder, split_by_episode, \
@@ -95,10 +96,15 @@ def _train_and_save(cfg: dict, tcfg, model_kwargs: dict, data, meta) -> dict:
     mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2], **model_kwargs)
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
-    logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
-    model, history = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, logger=logger,
-                                    progress=cfg.get("progress", True), desc=f"grounder {cfg['scenario']}",
-                                    checkpoint=out / "train_state.pt", resume=cfg.get("resume", False))
+    from gapl.loggers import RunLogger
+
+    logger = RunLogger(cfg.get("logger", "csv"), out)  # logs/ (CSV) + the chosen one (docs/logging.md)
+    try:
+        model, history = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, logger=logger,
+                                        progress=cfg.get("progress", True), desc=f"grounder {cfg['scenario']}",
+                                        checkpoint=out / "train_state.pt", resume=cfg.get("resume", False))
+    finally:
+        logger.close()
     metrics = effect_metrics(predict(model, obs[va]).numpy(), eff[va].numpy())
     provenance = {
         "scenario": cfg["scenario"],

@@ -19,6 +19,7 @@ train:
   seed: 0
 progress: true
 resume: false                        # continue from out/train_state.pt (written after every epoch)
+logger: csv                          # csv | tensorboard | wandb | mlflow (offline; out/logs CSV always; docs/logging.md)
 
 hydra:
   run:
