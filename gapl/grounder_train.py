@@ -71,6 +71,8 @@ class TrainConfig:
     patience: int = 20  # epochs without validation improvement before stopping
     val_fraction: float = 0.2  # fraction of *episodes* held out
     seed: int = 0
+    psi_weight: float = 0.0  # weight of the centred-utility (advice) loss, gapl.grounder.grounder_loss; 0 = effects only
+
 
     def __post_init__(self):
         check_float("lr", self.lr, min_value=0.0, max_value=1.0, min_inclusive=False)
@@ -79,6 +81,7 @@ class TrainConfig:
         check_int("patience", self.patience, min_value=1)
         check_float("val_fraction", self.val_fraction, min_value=0.0, max_value=0.9, min_inclusive=False)
         check_int("seed", self.seed, min_value=0)
+        check_float("psi_weight", self.psi_weight, min_value=0.0, max_value=1e4)
 
 
 def split_by_episode(episode: torch.Tensor, val_fraction: float, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -101,11 +104,11 @@ def _batches(n: int, size: int, g: torch.Generator | None):
 
 
 @torch.no_grad()
-def evaluate_loss(model, obs, effects, batch_size=1024) -> tuple[float, np.ndarray]:
+def evaluate_loss(model, obs, effects, batch_size=1024, psi_weight=0.0) -> tuple[float, np.ndarray]:
     model.eval()
     tot, per, n = 0.0, np.zeros(4), 0
     for b in _batches(obs.shape[0], batch_size, None):
-        loss, per_dim = grounder_loss(model, obs[b], effects[b])
+        loss, per_dim = grounder_loss(model, obs[b], effects[b], psi_weight)
         tot += float(loss) * len(b)
         per += per_dim.numpy() * len(b)
         n += len(b)
@@ -191,14 +194,14 @@ def train_grounder(
         model.train()
         tot, per, n = 0.0, np.zeros(4), 0
         for b in _batches(obs_train.shape[0], cfg.batch_size, g):
-            loss, per_dim = grounder_loss(model, obs_train[b], eff_train[b])
+            loss, per_dim = grounder_loss(model, obs_train[b], eff_train[b], cfg.psi_weight)
             opt.zero_grad()
             loss.backward()
             opt.step()
             tot += float(loss.detach()) * len(b)
             per += per_dim.detach().numpy() * len(b)
             n += len(b)
-        val, val_dims = evaluate_loss(model, obs_val, eff_val)
+        val, val_dims = evaluate_loss(model, obs_val, eff_val, psi_weight=cfg.psi_weight)
         history["epoch"].append(epoch)
         history["train"].append(tot / n)
         history["val"].append(val)

@@ -50,6 +50,10 @@ class RolloutConfig:
         gamma: discount of the reward sum (paper: ``gamma in (0, 1]``; we use PPO's 0.95).
         perturb: re-randomize the other vehicles' behaviour in each clone.
         speed_jitter: relative range of the other vehicles' desired-speed re-draw (0 disables).
+        common_seeds: give rollout ``k`` of every action the same perturbation seed (common random
+            numbers). Each action's effects keep their distribution; the *differences* between
+            the actions of a state, which decide the advice, lose the noise of independent draws
+            of the other drivers. ``False`` draws independent seeds per action.
     """
 
     horizon: int = 10
@@ -57,6 +61,7 @@ class RolloutConfig:
     gamma: float = 0.95
     perturb: bool = True
     speed_jitter: float = 0.1
+    common_seeds: bool = False
 
     def __post_init__(self):
         check_int("horizon", self.horizon, min_value=1, max_value=1000)
@@ -64,6 +69,7 @@ class RolloutConfig:
         check_float("gamma", self.gamma, min_value=0.0, max_value=1.0, min_inclusive=False)
         check_choice("perturb", self.perturb, (True, False))
         check_float("speed_jitter", self.speed_jitter, min_value=0.0, max_value=0.5)
+        check_choice("common_seeds", self.common_seeds, (True, False))
 
 
 def _no_observation() -> None:
@@ -142,7 +148,10 @@ def simulate_effects(
     for a in actions:
         check_choice("action", int(a), range(N_ACTIONS))
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
-    seeds = ss.generate_state(len(actions) * config.num_rollouts).reshape(len(actions), config.num_rollouts)
+    if config.common_seeds:
+        seeds = np.broadcast_to(ss.generate_state(config.num_rollouts), (len(actions), config.num_rollouts))
+    else:
+        seeds = ss.generate_state(len(actions) * config.num_rollouts).reshape(len(actions), config.num_rollouts)
     out = np.zeros((len(actions), config.num_rollouts, N_EFFECTS))
     for i, a in enumerate(actions):
         for k in range(config.num_rollouts):

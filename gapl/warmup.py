@@ -67,7 +67,7 @@ from typing import Any
 import numpy as np
 
 from gapl.actions import N_ACTIONS
-from gapl.config import ConfigError, check_choice, check_int, check_keys
+from gapl.config import ConfigError, check_choice, check_float, check_int, check_keys
 from gapl.io import atomic_save_npz, atomic_write_json, package_versions, remove_stale_temps
 from gapl.locks import DirLock
 from gapl.rollouts import RolloutConfig, simulate_effects
@@ -87,9 +87,18 @@ class WarmupDataError(ConfigError):
         super().__init__(f"{problem}; {fix}" if fix else problem)  # one argument: the error pickles
         self.problem, self.fix = problem, fix
 
+WARMUP_BEHAVIOURS = ("random", "mixed")
+"""Who drives the warm-up episodes: ``random`` (the paper: a uniform random policy) or ``mixed``
+(even episodes random, odd episodes highway-env's IDM/MOBIL driver with ``epsilon`` random actions:
+the states an ordinary, moving driver visits, which a random policy rarely reaches)."""
+
+_PAPER_READING = {"behaviour": "random", "epsilon": 0.2, "common_seeds": False}
+"""Options beyond the paper's warm-up recipe, at the values that reproduce it: left out of a
+dataset's identity there, so one made before the options existed still matches."""
 
 _ENV_KNOBS = (
     "lanes_count", "vehicles_density", "simulation_frequency", "policy_frequency", "duration", "highway_base",
+    "fast_sim",
 )
 
 
@@ -109,6 +118,9 @@ class WarmupConfig:
     seed: int = 0
     out: str = "artifacts/warmup/highway"
     max_episode_steps: int = 200  # cap on decision steps per warm-up episode
+    behaviour: str = "random"  # who drives the warm-up episodes: WARMUP_BEHAVIOURS
+    epsilon: float = 0.2  # behaviour=mixed: chance of a uniform random action in the idm_mobil episodes
+    common_seeds: bool = False  # the 5 actions of a state share their rollouts' perturbation seeds (RolloutConfig)
 
     def __post_init__(self):
         from gapl.envs import SCENARIOS
@@ -119,6 +131,8 @@ class WarmupConfig:
         check_int("seed", self.seed, min_value=0)
         check_int("vehicles_count", self.vehicles_count, min_value=2, max_value=50)
         check_int("max_episode_steps", self.max_episode_steps, min_value=1)
+        check_choice("behaviour", self.behaviour, WARMUP_BEHAVIOURS)
+        check_float("epsilon", self.epsilon, min_value=0.0, max_value=1.0)
         if not isinstance(self.out, str) or not self.out:
             raise ConfigError(f"out={self.out!r} must be a non-empty path")
         if not isinstance(self.env, dict):
@@ -132,7 +146,7 @@ class WarmupConfig:
         return math.ceil(self.samples / N_ACTIONS)
 
     def rollout_config(self) -> RolloutConfig:
-        return RolloutConfig(self.horizon, self.num_rollouts, self.gamma, True, self.speed_jitter)
+        return RolloutConfig(self.horizon, self.num_rollouts, self.gamma, True, self.speed_jitter, self.common_seeds)
 
     def env_kwargs(self) -> dict[str, Any]:
         from gapl.envs import scenario_config
@@ -146,6 +160,10 @@ class WarmupConfig:
         d = asdict(self)
         for k in ("samples", "workers", "out"):
             d.pop(k)
+        d["env"] = {k: v for k, v in d["env"].items() if k != "fast_sim"}  # bit-identical either way
+        for k, paper in _PAPER_READING.items():  # at the paper's reading the data do not depend on them
+            if d[k] == paper or (k == "epsilon" and d["behaviour"] == "random"):
+                d.pop(k)
         return d
 
 
@@ -169,6 +187,11 @@ def run_episode(cfg: WarmupConfig, episode: int) -> tuple[int, int]:
     env = _ENV_CACHE[key]
     reset_seed, action_rng, rollout_ss = _episode_seeds(cfg.seed, episode)
     obs, _ = env.reset(seed=reset_seed)
+    driver = None  # None: uniform random actions
+    if cfg.behaviour == "mixed" and episode % 2 == 1:
+        from gapl.planners import IDMMobilPlanner
+
+        driver = IDMMobilPlanner()
     rcfg = cfg.rollout_config()
     observations, effects, stds = [], [], []
     step_seeds = rollout_ss.spawn(cfg.max_episode_steps)
@@ -177,7 +200,11 @@ def run_episode(cfg: WarmupConfig, episode: int) -> tuple[int, int]:
         observations.append(obs)
         effects.append(mean)
         stds.append(std)
-        obs, _, terminated, truncated, _ = env.step(int(action_rng.integers(N_ACTIONS)))
+        if driver is None or action_rng.random() < cfg.epsilon:
+            action = int(action_rng.integers(N_ACTIONS))
+        else:
+            action = int(driver.act(env, obs, {}))
+        obs, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             break
     n = len(observations)

@@ -539,7 +539,7 @@ def test_main_job_stops_when_the_provider_keeps_failing(tmp_path, shared_stages,
     assert res.returncode == 2, res.stderr[-3000:]
     assert "error: llm.max_failure_ratio: 6 of the last 6 LLM evaluations fell back (ratio 1.00 > " \
            "max_failure_ratio=0.5" in res.stderr
-    assert requests == 12  # 6 states x (1 try + 1 retry), then the run stopped
+    assert requests == 1 + 12  # the provider check (500: transient, goes on), then 6 states x (1 try + 1 retry)
     assert not (tmp_path / "run" / "summary.json").exists()
     assert SECRET not in res.stderr + res.stdout
     count("provider: always HTTP 500 (main job stops past max_failure_ratio)", requests, requests)
@@ -551,7 +551,7 @@ def test_main_job_stops_when_the_provider_keeps_failing(tmp_path, shared_stages,
                             r"'intersection'\]"),
     (dict(epochs=3), r"grounder config: unknown key\(s\) \['epochs'\]; allowed keys: \['data', "),
     (dict(model={"arch": "transformer", "width": 8}), r"model: unknown key\(s\) \['width'\]; allowed keys: \['arch', "
-                                                      r"'d_model', 'dropout', 'n_heads', 'n_layers'\]"),
+                                                      r"'d_model', 'dropout', 'ego_relative', 'n_heads', 'n_layers'\]"),
     (dict(model={"arch": "rnn"}), r"model.arch='rnn' is not allowed; allowed values: \['transformer', 'mlp'\]"),
     (dict(model={"dropout": 1.5}), r"model.dropout=1.5 is out of range; allowed values: numbers in \[0.0, 0.99\]"),
     (dict(train={"lr": "fast"}), r"train.lr='fast' must be a number; allowed values: numbers in \(0.0, 1.0\]"),

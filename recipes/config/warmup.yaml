@@ -13,6 +13,10 @@ workers: 2               # worker processes (this machine has 2 cores)
 seed: 0
 out: artifacts/warmup/${scenario}
 max_episode_steps: 200   # cap on decision steps per warm-up episode
+behaviour: random        # random (the paper: uniform random actions) | mixed (every other episode IDM/MOBIL
+                         # with epsilon random actions; gapl/warmup.py WARMUP_BEHAVIOURS)
+epsilon: 0.2             # behaviour=mixed: random-action chance in the IDM/MOBIL episodes
+common_seeds: false      # true: the 5 actions of a state share their rollouts' perturbation seeds
 progress: true           # tqdm bar
 
 hydra:
