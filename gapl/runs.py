@@ -3,7 +3,9 @@
 A run directory (``out=``) holds ``checkpoint.pt`` (the training state, the run's config and its
 history: one row per PPO batch up to the checkpoint), ``history.json`` (a readable copy of that
 history, rewritten after every checkpoint and on resume) and ``logs/`` (TorchRL CSV logs, one
-``<step>,<value>`` row per batch, the step being the frame count).
+``<step>,<value>`` row per batch, the step being the frame count). With ``eval.every_frames`` > 0
+the checkpoint also holds the learning ``curve`` (one row per evaluation point up to the checkpoint)
+and ``curve.csv`` is rewritten from it on resume (:mod:`gapl.curves`).
 
 Every reader of a run's checkpoint (the resume of the main job, ``gapl.planners``,
 ``gapl.shaped_return``, ``recipes/evaluate.py``) goes through :func:`load_run_checkpoint`, so a
@@ -44,6 +46,10 @@ RESUME_KEYS_GROUNDER = ("grounder.max_epochs", "grounder.patience", "grounder.lr
 
 RESUME_KEYS_LLM = ("llm.model", "llm.temperature", "llm.n_samples", "llm.quantize")
 """Also compared for the presets with an LLM (``gapl``, ``wo_sim``)."""
+
+RESUME_KEYS_CURVE = ("eval.every_frames", "eval.curve_episodes")
+"""Also compared when either run takes learning-curve points (``eval.every_frames`` > 0; a config
+without the key took none): the points of a resumed run continue those in its checkpoint."""
 
 RESUME_FREE = ("ppo.total_frames",)
 """Keys under :data:`RESUME_KEYS` that may change on resume (a larger budget continues the run)."""
@@ -131,6 +137,8 @@ def config_differences(stored: dict[str, Any], current: dict[str, Any]) -> list[
     a config lacks it); :data:`RESUME_FREE` keys are ignored."""
     keys = set(resume_keys(stored.get("preset", ""))) | set(resume_keys(current.get("preset", "")))
     old, new = _flatten(stored), _flatten(current)
+    if old.get("eval.every_frames", 0) or new.get("eval.every_frames", 0):
+        keys |= set(RESUME_KEYS_CURVE)
 
     def selected(key: str) -> bool:
         return key not in RESUME_FREE and any(key == k or key.startswith(k + ".") for k in keys)
