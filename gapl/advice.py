@@ -736,7 +736,8 @@ def render_section(report: dict[str, Any]) -> str:
              f"Command: `{report['command']}`", "",
              f"Truth set `{t['path']}`: {t['states']} states ({', '.join(f'{p} {n}' for p, n in t['states_per_policy'].items())}), "
              f"episode seed base {t['seed']}, K = {t['num_rollouts']} rollouts per action, L = {t['horizon']}; "
-             f"its last generation run took {t['generation_s']} s wall; machine: {report['machine']}. psi statistics: {report['psi_stats']}. "
+             f"its last generation run: {t['generation_s']} s wall, {t.get('resumed_states', 'n/a')} of {t['states']} states "
+             f"taken from chunks already on disk; machine: {report['machine']}. psi statistics: {report['psi_stats']}. "
              f"Report: {report['seconds']} s.", "",
              "| source | agreement | regret | Spearman | crash Brier | crash ECE | valid |",
              "|---|---|---|---|---|---|---|"]

@@ -162,6 +162,7 @@ def run_scenario(cfg: dict, scenario: str, command: str) -> dict[str, Any]:
         "truth": {"path": tcfg.out, "states": truth.states, "states_per_policy": truth.meta["states_per_policy"],
                   "policies": truth.policies, "seed": tc["seed"], "num_rollouts": tc["num_rollouts"],
                   "horizon": tc["horizon"], "generation_s": truth.meta.get("seconds_this_run"),
+                  "resumed_states": sum(truth.meta.get("states_resumed_from_chunks", {}).values()),
                   "episodes_per_policy": truth.meta["episodes_per_policy"]},
         "sources": results,
         "provenance": provenance,
