@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 import torch
@@ -79,7 +80,9 @@ class LLMEffectTransform(Transform):
                                quantize=self.evaluator.config.quantize)
             for i in range(flat_obs.shape[0])
         ]
-        effects, valid = self.evaluator.evaluate(datas, self.horizon)
+        cache = self.evaluator.cache
+        with cache.batched() if cache is not None else contextlib.nullcontext():  # one sqlite commit per call
+            effects, valid = self.evaluator.evaluate(datas, self.horizon)
         effects_t = torch.as_tensor(effects, device=obs.device).reshape(*batch, N_ACTIONS, N_EFFECTS)
         valid_t = torch.as_tensor(valid, device=obs.device).reshape(batch)
         order = effects_t[..., 0].argsort(dim=-1, descending=True)
