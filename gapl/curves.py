@@ -167,7 +167,8 @@ SCENARIOS = ("highway", "merge", "roundabout", "intersection")
 CONFIG_KEYS = ("scenarios", "variants", "seeds", "frames", "every_frames", "curve_episodes", "baselines", "runs",
                "out", "workers", "dry_run", "aggregate_only", "progress", "train", "evaluate", "estimate")
 
-ESTIMATE_KEYS = ("train_frames_per_s", "eval_steps_per_s", "episode_steps", "warmup_samples_per_s", "run_start_s")
+ESTIMATE_KEYS = ("train_frames_per_s", "eval_steps_per_s", "episode_steps", "warmup_samples_per_s", "run_start_s",
+                 "rollout_slowdown")
 
 
 @dataclass
@@ -321,7 +322,6 @@ class Job:
     estimate_s: float             # single-job wall time on this machine
     variant: str | None = None
     seed: int | None = None
-    needs_artifacts: bool = True  # waits for the scenario's warm-up (and grounder) made by its first run
 
     def command(self) -> str:
         return " ".join(self.argv[1:])
@@ -364,12 +364,12 @@ def make_plan(cfg: CurvesConfig) -> list[Job]:
                 if first:
                     t += main["warmup"]["samples"] / est["warmup_samples_per_s"][scenario]
                 jobs.append(Job("train", scenario, f"{variant}-s{seed}", out,
-                                _train_argv(cfg, scenario, variant, seed, out), t, variant, seed, needs_artifacts=not first))
+                                _train_argv(cfg, scenario, variant, seed, out), t, variant, seed))
                 first = False
         for baseline in cfg.baselines:
             out = Path(cfg.runs) / scenario / baseline
             steps = cfg.curve_episodes * est["episode_steps"][scenario]
-            slow = 25.0 if baseline == "rollout" else 1.0  # rollout simulates 5 actions x L steps per decision
+            slow = est["rollout_slowdown"] if baseline == "rollout" else 1.0
             jobs.append(Job("baseline", scenario, baseline, out, _baseline_argv(cfg, scenario, baseline, out),
                             est["run_start_s"] + slow * steps / est["eval_steps_per_s"][scenario]))
     return jobs

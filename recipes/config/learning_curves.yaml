@@ -23,10 +23,12 @@ evaluate: {}               # extra recipes/evaluate.py overrides of the baseline
 # Single-run speeds on this machine (2 cores), used only for the estimate printed before work.
 estimate:
   train_frames_per_s: {highway: 30, merge: 42, roundabout: 24, intersection: 16}  # 4 envs, GAPL stack
-  eval_steps_per_s: {highway: 20, merge: 30, roundabout: 15, intersection: 10}    # one env, full stack
+  eval_steps_per_s: {highway: 6, merge: 9, roundabout: 5, intersection: 3}       # one env, stack built per point:
+                           # highway measured (plain PPO, 8 episodes in 38 s, loaded machine), others scaled by env speed
   episode_steps: {highway: 30, merge: 20, roundabout: 11, intersection: 13}
   warmup_samples_per_s: {highway: 18, merge: 40, roundabout: 12, intersection: 7.9}
   run_start_s: 15          # process start, imports, env construction
+  rollout_slowdown: 25     # the rollout baseline's time per step over a plain env step (5 actions x L steps simulated)
 
 hydra:
   run:
