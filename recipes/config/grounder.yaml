@@ -10,6 +10,7 @@ model:
   n_heads: 4
   n_layers: 2
   dropout: 0.0
+  ego_relative: false                # also feed each vehicle's features minus the ego's (transformer)
 train:
   lr: 1.0e-4                         # Adam (paper, Appendix A)
   batch_size: 128                    # states per minibatch (x 5 actions)
@@ -17,6 +18,7 @@ train:
   patience: 20                       # early stopping on the validation loss [epochs]
   val_fraction: 0.2                  # held-out fraction of episodes
   seed: 0
+  psi_weight: 0.0                    # weight of the centred-utility (advice) loss; 0 = the paper's effect losses only
 progress: true
 resume: false                        # continue from out/train_state.pt (written after every epoch)
 logger: csv                          # csv | tensorboard | wandb | mlflow (offline; out/logs CSV always; docs/logging.md)
