@@ -1,54 +1,75 @@
-"""Pipeline speed: collector frames/s of the full GAPL stack vs plain PPO, and policy latency.
+"""Pipeline speed: PPO training frames/s of recipes/gapl_ppo.py per collector.kind, plain PPO vs the GAPL stack.
 
-    python bench/bench_pipeline.py [--scenario highway] [--frames 512] [--num-envs 4]
+    python bench/bench_pipeline.py [--scenarios highway merge roundabout intersection] [--frames 768]
 
-* frames/s of a TorchRL Collector (ParallelEnv of --num-envs, the Transformer-PPO actor) for
-  preset ``wo_distiller`` (plain PPO env) and preset ``gapl`` (LLMEffect + Grounder + Distiller +
-  ShapedReward), the latter with a warm LLM cache (the same seeded collection is run once before
-  timing, so every LLM answer of the timed run is a cache hit: the paper makes one real call per
-  step, here we time the rest of the stack). Same seeds and weights for both; interleaved, best of
-  --repeats. Goal: gapl / plain >= 0.8.
-* the actor's decision latency at batch 1 (one observation stack [4, N, 5]), 1 thread, median.
-  Goal <= 2 ms (the paper reports 125-138 ms per step including its LLM call).
-Backend: gapl-rules/v1 (rule-based, not a language model). Grounder: --checkpoint, or a randomly
-initialised one of the default size (its cost does not depend on the weights).
+For each scenario, the recipe's own training stage (``stage_train``: collection + GAE + the PPO /
+distiller update, checkpoints) runs with the yaml defaults (4 envs, 256 frames per batch, 4 epochs,
+minibatch 128) for preset ``wo_distiller`` (plain PPO) and ``gapl`` (LLM stage + grounder + distiller
++ shaped reward), each with ``collector.kind=single`` (one Collector over ParallelEnv, the whole
+stack in the main process) and ``collector.kind=multi_sync`` (the default), interleaved in one run.
+Training frames/s is measured from the end of the first batch to the end of the last (steady state:
+the worker start-up and the first batch are left out; the start-up is printed apart).
+The LLM backend is gapl-rules/v1 (rule-based, not a language model) with a fresh cache per run, so
+every state is evaluated (a cache miss and one in-process litellm call, or a hit where a state repeats).
+The grounder is randomly initialised at the default size (its cost does not depend on the weights).
+Goals (issue 15): multi_sync plain >= 1.7x single plain, multi_sync gapl >= 0.85x multi_sync plain.
+Also the actor's decision latency at batch 1 (one observation stack [4, N, 5]), 1 thread, median.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import statistics
 import tempfile
 import time
 import warnings
+from pathlib import Path
 
 warnings.filterwarnings("ignore")
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def collect(preset, scenario, ckpt, frames, num_envs, cache, seed=0):
+class _Clock:
+    """A ``stage_train`` logger that notes when each batch ends."""
+
+    def __init__(self):
+        self.marks: list[tuple[int, float]] = []
+
+    def log(self, row, step):
+        self.marks.append((int(step), time.perf_counter()))
+
+    def close(self):
+        pass
+
+
+def _recipe():
+    spec = importlib.util.spec_from_file_location("gapl_ppo_recipe", ROOT / "recipes" / "gapl_ppo.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def train_fps(recipe, scenario: str, preset: str, kind: str, frames: int, tmp: Path, ckpt: Path) -> tuple[float, float]:
+    """(steady-state training frames/s, seconds from the start to the end of the first batch)."""
     import torch
-    from torchrl.collectors import Collector
+    from omegaconf import OmegaConf
 
-    from gapl.grounder_train import load_grounder
-    from gapl.llm.evaluator import LLMConfig
-    from gapl.pipeline import make_gapl_env
-    from gapl.policy import make_actor_critic
-    from gapl.utility import Distiller
-
-    torch.manual_seed(seed)
-    g, _ = load_grounder(ckpt)
-    env = make_gapl_env(scenario, preset=preset, num_envs=num_envs, grounder_checkpoint=ckpt,
-                        distiller=Distiller(g.target_mean, g.target_std), llm_config=LLMConfig(cache_path=cache),
-                        seed=seed)
-    actor, _ = make_actor_critic(env.action_spec, 4, 10, 5)
-    collector = Collector(env, actor, frames_per_batch=frames // 4, total_frames=frames,
-                          auto_register_policy_transforms=False)
-    t = time.perf_counter()
-    n = sum(b.numel() for b in collector)
-    dt = time.perf_counter() - t
-    collector.shutdown()
-    return n / dt
+    base = OmegaConf.load(ROOT / "recipes" / "config" / "gapl_ppo.yaml")
+    base.pop("hydra", None)
+    run = tmp / f"{scenario}-{preset}-{kind}"
+    cfg = OmegaConf.to_container(OmegaConf.merge(base, OmegaConf.from_dotlist([
+        f"scenario={scenario}", f"preset={preset}", f"collector.kind={kind}", f"ppo.total_frames={frames}",
+        f"out={run}", "progress=false", f"llm.cache_path={run / 'llm.sqlite'}", f"checkpoint_every={10**6}"])),
+        resolve=True)
+    recipe.validate(cfg)
+    run.mkdir(parents=True)
+    clock = _Clock()
+    t0 = time.perf_counter()
+    recipe.stage_train(cfg, ckpt, (torch.zeros(4), torch.ones(4)), run, {}, None, logger=clock)
+    (f0, t1), (f1, t2) = clock.marks[0], clock.marks[-1]
+    return (f1 - f0) / (t2 - t1), t1 - t0
 
 
 def main():
@@ -60,23 +81,32 @@ def main():
     from gapl.policy import make_actor_critic
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", default="highway")
-    p.add_argument("--checkpoint", default=None)
-    p.add_argument("--frames", type=int, default=512)
-    p.add_argument("--num-envs", type=int, default=4)
-    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--scenarios", nargs="+", default=["highway", "merge", "roundabout", "intersection"])
+    p.add_argument("--frames", type=int, default=768, help="training frames per run (3 batches of 256)")
     a = p.parse_args()
-    tmp = tempfile.mkdtemp()
-    ckpt = a.checkpoint
-    if ckpt is None:
-        ckpt = os.path.join(tmp, "g.pt")
-        save_grounder(ckpt, build_grounder(GrounderConfig()), {"scenario": a.scenario, "features": list(FEATURES)})
-    cache = os.path.join(tmp, "llm.sqlite")
-    collect("gapl", a.scenario, ckpt, a.frames, a.num_envs, cache)  # warm the LLM cache
-    plain, full = [], []
-    for _ in range(a.repeats):
-        plain.append(collect("wo_distiller", a.scenario, ckpt, a.frames, a.num_envs, cache))
-        full.append(collect("gapl", a.scenario, ckpt, a.frames, a.num_envs, cache))
+    tmp = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
+    recipe = _recipe()
+    rows = []
+    for scenario in a.scenarios:
+        ckpt = tmp / f"g-{scenario}.pt"
+        save_grounder(ckpt, build_grounder(GrounderConfig()), {"scenario": scenario, "features": list(FEATURES)})
+        r = {}
+        for preset in ("wo_distiller", "gapl"):
+            for kind in ("single", "multi_sync"):
+                r[preset, kind] = train_fps(recipe, scenario, preset, kind, a.frames, tmp, ckpt)
+                print(f"{scenario} {preset} {kind}: {r[preset, kind][0]:.1f} frames/s "
+                      f"(start-up + first batch {r[preset, kind][1]:.1f} s)", flush=True)
+        rows.append((scenario, r))
+    load = os.getloadavg()
+    print(f"\n{a.frames} training frames per run, 4 envs, 256 frames per batch; load average at the end "
+          f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1/5/15 min) on {os.cpu_count()} cores\n")
+    print("| scenario | plain, single | plain, multi_sync | speed-up | GAPL, single | GAPL, multi_sync | speed-up "
+          "| GAPL / plain (multi_sync) |\n|---|---|---|---|---|---|---|---|")
+    for scenario, r in rows:
+        ps, pm = r["wo_distiller", "single"][0], r["wo_distiller", "multi_sync"][0]
+        gs, gm = r["gapl", "single"][0], r["gapl", "multi_sync"][0]
+        print(f"| {scenario} | {ps:.1f} | {pm:.1f} | {pm / ps:.2f}x | {gs:.1f} | {gm:.1f} | {gm / gs:.2f}x | "
+              f"{gm / pm:.2f} |")
     torch.set_num_threads(1)
     actor, _ = make_actor_critic(None, 4, 10, 5)
     from tensordict import TensorDict
@@ -91,11 +121,6 @@ def main():
             t = time.perf_counter()
             actor(x)
             ts.append((time.perf_counter() - t) * 1e3)
-    print(f"\n| {a.scenario}, {a.frames} frames, {a.num_envs} envs, best of {a.repeats} | frames/s |\n|---|---|")
-    print(f"| plain PPO env (preset wo_distiller) | {max(plain):.1f} |")
-    print(f"| full GAPL stack, cached LLM answers (preset gapl) | {max(full):.1f} |")
-    print(f"| ratio gapl / plain | {max(full) / max(plain):.2f} |")
-    print(f"\nall runs: plain {[round(x, 1) for x in plain]}, gapl {[round(x, 1) for x in full]}")
     print(f"\n| actor decision latency, batch 1, 1 thread | median {statistics.median(ts):.3f} ms | "
           f"p90 {sorted(ts)[int(0.9 * len(ts))]:.3f} ms |")
 
