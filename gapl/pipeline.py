@@ -159,8 +159,8 @@ class CollectorConfig:
             grounder, frame stack) with their own copy of the policy, synced before every batch;
             ``single``: one ``Collector`` in the main process over ``ParallelEnv(ppo.num_envs)`` and
             the whole stack. Both are on-policy in the same way (:class:`TrainingCollection`).
-        workers: worker processes of ``multi_sync`` (1..64, a divisor of ``ppo.num_envs``); unused by
-            ``single``.
+        workers: most worker processes of ``multi_sync`` (1..64): it uses the largest divisor of
+            ``ppo.num_envs`` not above it (each worker steps the same number of envs); unused by ``single``.
     """
 
     kind: str
@@ -172,14 +172,10 @@ class CollectorConfig:
         check_choice("collector.kind", self.kind, COLLECTOR_KINDS)
         check_int("collector.workers", self.workers, min_value=1, max_value=64)
 
-    def check(self, num_envs: int) -> None:
-        """Raise ``ConfigError`` unless ``workers`` divides ``ppo.num_envs`` (``multi_sync``)."""
-        from gapl.config import ConfigError
-
-        if self.kind == "multi_sync" and (self.workers > num_envs or num_envs % self.workers):
-            raise ConfigError(f"collector.workers={self.workers} must divide ppo.num_envs={num_envs} (each worker "
-                              "steps the same number of envs); allowed: the divisors of ppo.num_envs, or "
-                              "collector.kind=single")
+    def workers_for(self, num_envs: int) -> int:
+        """The worker processes ``multi_sync`` starts for ``num_envs`` envs: the largest divisor of
+        ``num_envs`` that is at most ``workers``."""
+        return max(k for k in range(1, min(self.workers, num_envs) + 1) if num_envs % k == 0)
 
 
 class RewardStages:
@@ -311,9 +307,9 @@ class TrainingCollection:
 
     def __init__(self, cfg: dict[str, Any], grounder_checkpoint, distiller, reward_norm, evaluator, *,
                  collector: CollectorConfig, seed: int | None):
-        collector.check(cfg["ppo"]["num_envs"])
         self.cfg, self.kind, self.evaluator = cfg, collector.kind, evaluator
-        self.num_envs, self.workers = cfg["ppo"]["num_envs"], collector.workers
+        self.num_envs = cfg["ppo"]["num_envs"]
+        self.workers = collector.workers_for(self.num_envs)
         self._collector = None
         self._counters_path = None
         self.reward_stages = None

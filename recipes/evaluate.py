@@ -33,7 +33,7 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 warnings.filterwarnings("ignore", category=FutureWarning)
 
 TOP_KEYS = ("planner", "scenario", "episodes", "seeds", "workers", "max_steps", "checkpoint", "grounder", "env",
-            "planner_options", "llm", "out", "progress", "shaped_from")
+            "planner_options", "llm", "out", "progress", "shaped_from", "video", "video_episodes", "video_fps")
 
 
 def episode_seeds(seed: int, episode: int) -> tuple[int, int]:
@@ -73,10 +73,16 @@ def validate(cfg: dict) -> None:
     if cfg["max_steps"] is not None:
         check_int("max_steps", cfg["max_steps"], min_value=1)
     check_choice("progress", cfg["progress"], (True, False))
+    check_choice("video", cfg.get("video", False), (True, False))
+    check_int("video_episodes", cfg.get("video_episodes", 1), min_value=1)
+    check_int("video_fps", cfg.get("video_fps", 4), min_value=1, max_value=60)
     check_keys("env", cfg["env"], ("vehicles_count", "knobs"))
     scenario_config(cfg["scenario"], vehicles_count=cfg["env"]["vehicles_count"], **dict(cfg["env"]["knobs"]))
     PlannerOptions(**cfg["planner_options"])
-    LLMConfig(**cfg["llm"])
+    llm = LLMConfig(**cfg["llm"])
+    if (llm.max_calls is not None or llm.max_cost_usd is not None) and cfg["workers"] > 1:
+        raise ConfigError(f"llm.max_calls / llm.max_cost_usd need workers=1 (each of workers={cfg['workers']} "
+                          "processes would have a budget of its own)")
     if cfg.get("shaped_from") is not None:
         for s in seeds:
             path = checkpoint_for(cfg, s, "shaped_from")
@@ -123,6 +129,10 @@ def build(cfg: dict, seed: int):
         planner = make_planner(cfg["planner"], scenario=cfg["scenario"], vehicles_count=e["vehicles_count"],
                                env_knobs=dict(e["knobs"]), options=PlannerOptions(**cfg["planner_options"]),
                                llm_config=LLMConfig(**cfg["llm"]), grounder=cfg["grounder"], checkpoint=ckpt)
+        if cfg.get("video", False):
+            from gapl.video import enable_rendering
+
+            enable_rendering(env)  # rgb_array, offscreen: rendered only for the episodes that get a video
         _WORKER[key] = (env, planner)
     return _WORKER[key]
 
@@ -154,12 +164,18 @@ def run_episode(cfg: dict, env, planner, seed: int, episode: int):
     reference = route_reference(env, cfg["scenario"])
     tracker = EpisodeTracker(reference, info)
     calls0, prompts0 = planner.llm_counts()
+    llm0 = _llm_spent(planner)
+    recorder = video_recorder(cfg, env, planner, seed, episode)
     limit = cfg["max_steps"] or 10**9
     truncated = False
     while True:
+        if recorder is not None:
+            recorder.before_decision()
         t0 = time.perf_counter()
         action = planner.act(env, obs, info)
         dt = time.perf_counter() - t0
+        if recorder is not None:  # the state of this decision, its effects and the action (after the timing)
+            recorder.decision(obs, info, action)
         obs, reward, terminated, truncated, info = env.step(action)
         tracker.step(action, reward, info, decision_s=dt)
         if terminated or truncated:
@@ -171,12 +187,41 @@ def run_episode(cfg: dict, env, planner, seed: int, episode: int):
     record = tracker.finish(planner=cfg["planner"], scenario=cfg["scenario"], seed=seed, episode=episode,
                             env_seed=env_seed, truncated=truncated, llm_calls=calls - calls0,
                             llm_prompts=prompts - prompts0, arrived=goal_reached(env, cfg["scenario"], reference))
+    record.extra.update({k: v - llm0[k] for k, v in _llm_spent(planner).items()})
+    if recorder is not None:
+        record.extra["video"] = recorder.finish(info)
     planner.on_episode_end(record)
     scorer = scorer_for(cfg, seed)
     if scorer is not None:  # after the episode: the replay never touches the evaluated env or planner
         record.shaped_return = scorer.score(record.env_seed, record.actions, record.trajectory)
         record.extra["shaped_from"] = scorer.checkpoint
     return record
+
+
+def _llm_spent(planner) -> dict[str, float]:
+    """Cumulative LLM tokens, cost [USD] and call latency [s] of ``planner`` (zeros without an LLM)."""
+    c = planner.llm.evaluator.counters if planner.llm is not None else None
+    if c is None:
+        return {"llm_tokens": 0, "llm_cost_usd": 0.0, "llm_latency_s": 0.0}
+    return {"llm_tokens": c.prompt_tokens + c.completion_tokens, "llm_cost_usd": c.cost_usd,
+            "llm_latency_s": c.latency_s}
+
+
+def video_recorder(cfg: dict, env, planner, seed: int, episode: int):
+    """A :class:`gapl.video.EpisodeRecorder` writing ``<out>/videos/s<seed>-e<episode>.mp4`` (and .gif)
+    when ``video=true`` and ``episode < video_episodes``, else None."""
+    if not cfg.get("video", False) or episode >= cfg.get("video_episodes", 1):
+        return None
+    from gapl.llm.evaluator import LLMConfig
+    from gapl.video import EpisodeRecorder, probe_for
+
+    key = ("probe", checkpoint_for(cfg, seed) or "")
+    if key not in _WORKER:  # effects for the panel of a trained policy (the others expose their own)
+        e = cfg["env"]
+        _WORKER[key] = probe_for(planner, cfg["scenario"], llm_config=LLMConfig(**cfg["llm"]),
+                                 vehicles_count=e["vehicles_count"], env_knobs=dict(e["knobs"]))
+    return EpisodeRecorder(env, planner, Path(cfg["out"]) / "videos" / f"s{seed}-e{episode}", probe=_WORKER[key],
+                           fps=cfg.get("video_fps", 4))
 
 
 def run_unit(cfg: dict, seed: int, episodes: list[int]) -> list[dict]:
@@ -235,6 +280,12 @@ def run(cfg: dict) -> dict:
     from gapl.planners import PLANNER_CLASSES, PLANNERS
 
     validate(cfg)
+    from gapl.planners import PLANNER_CATEGORIES
+
+    if PLANNER_CATEGORIES[cfg["planner"]] != "classical":  # may ask the LLM: a hosted one gets one request first
+        from gapl.llm.evaluator import LLMConfig, check_provider
+
+        check_provider(LLMConfig(**cfg["llm"]), cache=False)
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
     memory = PLANNER_CLASSES[cfg["planner"]].episodic_memory
@@ -266,6 +317,13 @@ def run(cfg: dict) -> dict:
     bar.close()
     summary = summarize(records)
     summary["provenance"] = provenance
+    steps = sum(r["steps"] for r in records) or 1
+    spent = {k: sum(r["extra"].get(k, 0) for r in records) for k in ("llm_tokens", "llm_cost_usd", "llm_latency_s")}
+    summary["llm"] = {"calls": round(sum(r["llm_calls_per_step"] * r["steps"] for r in records)), **spent,
+                      "tokens_per_step": spent["llm_tokens"] / steps, "cost_usd_per_step": spent["llm_cost_usd"] / steps,
+                      "latency_s_per_step": spent["llm_latency_s"] / steps}
+    summary["videos"] = [r["extra"]["video"] for r in sorted(records, key=lambda r: (r["seed"], r["episode"]))
+                         if "video" in r["extra"]]
     summary["wall_s"] = round(time.time() - t0, 1)
     summary["workers"] = workers
     atomic_write_json(out / "summary.json", {**summary, "config": cfg, "versions": package_versions(),

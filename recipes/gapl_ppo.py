@@ -5,6 +5,8 @@ Stages, each reusing an existing artifact whose config matches:
 (TorchRL ``ClipPPOLoss`` + ``GAE``) on the shaped reward with the distiller loss in the same
 optimizer step, L = lambda_PPO L_PPO + lambda_Dis L_Dis, 4. an evaluation summary.
 Checkpoints every ``checkpoint_every`` batches; ``resume=true`` continues after a kill.
+With ``eval.every_frames=N`` the training loop also evaluates the deterministic policy every N frames
+(:func:`curve_point`) and keeps the rows in the checkpoint and ``<out>/curve.csv``.
 """
 
 from __future__ import annotations
@@ -130,11 +132,12 @@ def load_resume_state(cfg: dict, out: Path) -> dict | None:
     return state
 
 
-def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dict, resume_state: dict | None = None):
+def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dict, resume_state: dict | None = None,
+                budget=None, logger=None):
     import torch
 
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from gapl.pipeline import make_gapl_env_from_config
+    from gapl.pipeline import CollectorConfig, TrainingCollection
     from gapl.utility import Distiller, RunningNorm
 
     p = cfg["ppo"]
@@ -142,16 +145,21 @@ def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dic
     mean, std = stats
     distiller, reward_norm = Distiller(mean, std), RunningNorm()
     uses_llm = cfg["preset"] in ("gapl", "wo_sim")
-    evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"])) if uses_llm else None
+    evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"]), budget=budget) if uses_llm else None
     done_batches = resume_state["batch"] if resume_state else 0
     # a resumed run goes on with new episodes (env seed offset by the batches done), not a replay of the first ones
-    env = make_gapl_env_from_config(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=p["num_envs"],
-                                    seed=cfg["seed"] + 1_000_003 * done_batches)
+    # collection: collector.kind (gapl.pipeline.TrainingCollection; both kinds on-policy alike)
+    collection = TrainingCollection(cfg, ckpt, distiller, reward_norm, evaluator, collector=CollectorConfig(
+        **cfg["collector"]), seed=cfg["seed"] + 1_000_003 * done_batches)
+    evaluate_curve = None
+    if cfg["eval"]["every_frames"]:  # learning-curve points (eval.every_frames; gapl.curves)
+        def evaluate_curve(actor, batch, frames):
+            return curve_point(cfg, ckpt, actor, distiller, reward_norm, batch, frames, budget=budget)
     try:
-        return _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times, resume_state)
+        return _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_times, resume_state, logger,
+                           evaluate_curve=evaluate_curve)
     except BaseException:
-        if not env.is_closed:
-            env.close()
+        collection.close()
         raise
 
 
@@ -188,12 +196,11 @@ def _os_reason(err: OSError) -> str:
     return f"{name}: {text}" if name else text
 
 
-def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times, resume_state=None):
+def _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_times, resume_state=None, logger=None,
+                evaluate_curve=None):
     import torch
-    from torchrl.collectors import Collector
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
-    from torchrl.record.loggers import CSVLogger
     from tqdm.auto import tqdm
 
     from gapl.policy import make_actor_critic
@@ -202,12 +209,13 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times, r
 
     p, d = cfg["ppo"], cfg["decision"]
     uses_llm = evaluator is not None
+    env = collection.env
     n_obs = env.observation_spec["observation"].shape[-2:]
     torch.manual_seed(cfg["seed"])  # the same initial policy for every preset of a seed (fair ablations)
     actor, critic = make_actor_critic(env.action_spec, p["seq_len"], n_obs[0], n_obs[1], d_model=p["d_model"],
                                       mask_key=LLM_CANDIDATES_KEY if (d["mask_actions"] and uses_llm) else None)
     with torch.no_grad():
-        probe = env.reset()
+        probe = collection.probe()
         actor(probe)
         critic(probe)
     loss_mod = ClipPPOLoss(actor, critic, clip_epsilon=p["clip"], entropy_coeff=p["entropy"],
@@ -216,7 +224,7 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times, r
     optim = torch.optim.Adam([{"params": loss_mod.parameters(), "lr": p["lr"]},
                               {"params": distiller.parameters(), "lr": p["distiller_lr"]}])
     state_path = out / "checkpoint.pt"
-    start_batch, frames_done, history = 0, 0, []
+    start_batch, frames_done, history, curve = 0, 0, [], []
     if resume_state is not None:
         state = resume_state
         try:
@@ -233,85 +241,124 @@ def _train_loop(cfg, env, evaluator, distiller, reward_norm, out, stage_times, r
             raise DamagedFileError(f"{state_path} does not fit this run's model ({error_reason(err)}): "
                                    f"{RESUME_FIX}") from None
         start_batch, frames_done, history = state["batch"], state["frames"], list(state["history"])
+        curve = list(state.get("curve", []))
     # the pair on disk matches the checkpoint: history.json restored from it, log rows past it dropped
     _write(out / "history.json", json.dumps(history, indent=1).encode())
     from gapl.runs import truncate_csv_logs
 
     if (out / "logs").is_dir():
         truncate_csv_logs(out / "logs", frames_done)
-    remaining = p["total_frames"] - frames_done
-    loggers = [CSVLogger(exp_name="train", log_dir=str(out / "logs"))]
-    if importlib.util.find_spec("tensorboard") is not None:  # TensorBoard too, when it is installed
-        from torchrl.record.loggers import TensorboardLogger
+    if evaluate_curve is not None:  # curve.csv = the checkpoint's curve; the initial policy is point 0
+        from gapl.curves import curve_csv_bytes, curve_due
 
-        loggers.append(TensorboardLogger(exp_name="train", log_dir=str(out / "tensorboard")))
+        if frames_done == 0:
+            curve = [evaluate_curve(actor, 0, 0)]
+        _write(out / "curve.csv", curve_csv_bytes(curve))
+    remaining = p["total_frames"] - frames_done
+    if logger is None:
+        from gapl.loggers import RunLogger
+
+        logger = RunLogger(cfg.get("logger", "csv"), out)  # logs/ (CSV) + the chosen one (docs/logging.md)
     t0 = time.time()
     if remaining > 0:
-        collector = Collector(env, actor, frames_per_batch=p["frames_per_batch"], total_frames=remaining,
-                              auto_register_policy_transforms=False)
+        collector = collection.collector(actor, p["frames_per_batch"], remaining)
         bar = tqdm(total=p["total_frames"], initial=frames_done, unit="frame", desc=f"{cfg['preset']} {cfg['scenario']}",
                    disable=not cfg["progress"], dynamic_ncols=True)
         batch_idx = start_batch
-        for batch in collector:
-            batch_idx += 1
-            frames_done += batch.numel()
-            with torch.no_grad():
-                gae(batch)
-            flat = batch.reshape(-1)
-            stats_ppo, stats_dis = [], []
-            for _ in range(p["epochs"]):
-                perm = torch.randperm(flat.shape[0])
-                for i in range(0, flat.shape[0], p["minibatch"]):
-                    mb = flat[perm[i : i + p["minibatch"]]]
-                    terms = loss_mod(mb)
-                    l_ppo = terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]
-                    total = p["lambda_ppo"] * l_ppo
-                    if cfg["preset"] == "gapl":
-                        mask = mb[LLM_CANDIDATES_KEY] & mb[LLM_VALID_KEY].unsqueeze(-1)
-                        l_dis = distiller_loss(distiller, mb[LLM_EFFECTS_KEY], mb[GRO_EFFECTS_KEY], mask)
-                        total = total + p["lambda_dis"] * l_dis
-                        stats_dis.append(float(l_dis.detach()))
-                    optim.zero_grad()
-                    total.backward()
-                    torch.nn.utils.clip_grad_norm_(list(loss_mod.parameters()) + list(distiller.parameters()),
-                                                   p["max_grad_norm"])
-                    optim.step()
-                    stats_ppo.append(float(l_ppo.detach()))
-            shaped = _summary_of(batch, "episode_reward")
-            raw = _summary_of(batch, ("gapl", "episode_env_reward"))
-            crashed = batch["next", "crashed"][batch["next", "done"].squeeze(-1)]
-            row = {"batch": batch_idx, "frames": frames_done, "loss_ppo": sum(stats_ppo) / len(stats_ppo),
-                   "loss_distiller": sum(stats_dis) / len(stats_dis) if stats_dis else None,
-                   "episode_return_shaped": shaped.mean().item() if shaped is not None else None,
-                   "episode_return_env": (raw if raw is not None else shaped).mean().item() if shaped is not None else None,
-                   "episodes": int(batch["next", "done"].sum()), "crashes": int(crashed.sum()),
-                   "frames_per_s": frames_done / max(time.time() - t0, 1e-9) if start_batch == 0 else None}
-            history.append(row)
-            for k, v in row.items():
-                if isinstance(v, (int, float)) and v is not None:
-                    for logger in loggers:
-                        logger.log_scalar(k, v, step=frames_done)
-            bar.update(batch.numel())
-            bar.set_postfix(ret_env=row["episode_return_env"], ret_shaped=row["episode_return_shaped"])
-            if batch_idx % cfg["checkpoint_every"] == 0 or frames_done >= p["total_frames"]:
-                import io
+        import copy
+        import io
 
-                buf = io.BytesIO()
-                torch.save({"loss": loss_mod.state_dict(), "actor": actor.state_dict(), "distiller": distiller.state_dict(),
-                            "reward_norm": reward_norm.state_dict(), "optim": optim.state_dict(),
-                            "torch_rng": torch.get_rng_state(), "batch": batch_idx, "frames": frames_done,
-                            "config": cfg, "history": history}, buf)
-                _write(state_path, buf.getvalue())  # the history inside: a kill before the next line loses no row
-                _write(out / "history.json", json.dumps(history, indent=1).encode())
+        from gapl.llm.evaluator import LLMBudgetExceeded
+
+        # what collection changes besides the batch, as it was after the last finished batch (a budget stop saves it)
+        snap = {"reward_norm": copy.deepcopy(reward_norm.state_dict()), "torch_rng": torch.get_rng_state()}
+
+        def save_checkpoint():
+            buf = io.BytesIO()
+            torch.save({"loss": loss_mod.state_dict(), "actor": actor.state_dict(), "distiller": distiller.state_dict(),
+                        "reward_norm": snap["reward_norm"], "optim": optim.state_dict(), "torch_rng": snap["torch_rng"],
+                        "batch": batch_idx, "frames": frames_done, "config": cfg, "history": history,
+                        "llm_budget": evaluator.budget.state() if evaluator else None, "curve": curve}, buf)
+            _write(state_path, buf.getvalue())  # the history inside: a kill before the next line loses no row
+            _write(out / "history.json", json.dumps(history, indent=1).encode())
+
+        try:
+            for batch in collector:
+                batch = collection.postprocess(batch)  # multi_sync: reward stages, LLM counters
+                batch_idx += 1
+                frames_done += batch.numel()
+                with torch.no_grad():
+                    gae(batch)
+                flat = batch.reshape(-1)
+                stats_ppo, stats_dis = [], []
+                for _ in range(p["epochs"]):
+                    perm = torch.randperm(flat.shape[0])
+                    for i in range(0, flat.shape[0], p["minibatch"]):
+                        mb = flat[perm[i : i + p["minibatch"]]]
+                        terms = loss_mod(mb)
+                        l_ppo = terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]
+                        total = p["lambda_ppo"] * l_ppo
+                        if cfg["preset"] == "gapl":
+                            mask = mb[LLM_CANDIDATES_KEY] & mb[LLM_VALID_KEY].unsqueeze(-1)
+                            l_dis = distiller_loss(distiller, mb[LLM_EFFECTS_KEY], mb[GRO_EFFECTS_KEY], mask)
+                            total = total + p["lambda_dis"] * l_dis
+                            stats_dis.append(float(l_dis.detach()))
+                        optim.zero_grad()
+                        total.backward()
+                        torch.nn.utils.clip_grad_norm_(list(loss_mod.parameters()) + list(distiller.parameters()),
+                                                       p["max_grad_norm"])
+                        optim.step()
+                        stats_ppo.append(float(l_ppo.detach()))
+                shaped = _summary_of(batch, "episode_reward")
+                raw = _summary_of(batch, ("gapl", "episode_env_reward"))
+                crashed = batch["next", "crashed"][batch["next", "done"].squeeze(-1)]
+                row = {"batch": batch_idx, "frames": frames_done, "loss_ppo": sum(stats_ppo) / len(stats_ppo),
+                       "loss_distiller": sum(stats_dis) / len(stats_dis) if stats_dis else None,
+                       "episode_return_shaped": shaped.mean().item() if shaped is not None else None,
+                       "episode_return_env": (raw if raw is not None else shaped).mean().item() if shaped is not None else None,
+                       "episodes": int(batch["next", "done"].sum()), "crashes": int(crashed.sum()),
+                       "frames_per_s": frames_done / max(time.time() - t0, 1e-9) if start_batch == 0 else None}
+                history.append(row)
+                logger.log({**row, **_batch_metrics(row, evaluator)}, step=frames_done)
+                bar.update(batch.numel())
+                bar.set_postfix(ret_env=row["episode_return_env"], ret_shaped=row["episode_return_shaped"])
+                snap = {"reward_norm": copy.deepcopy(reward_norm.state_dict()), "torch_rng": torch.get_rng_state()}
+                point = evaluate_curve is not None and curve_due(frames_done, cfg["eval"]["every_frames"])
+                if point:  # evaluate the current deterministic policy (own env, training's RNG untouched)
+                    curve.append(evaluate_curve(actor, batch_idx, frames_done))
+                if batch_idx % cfg["checkpoint_every"] == 0 or frames_done >= p["total_frames"] or point:
+                    save_checkpoint()  # every curve row is in a checkpoint before it is in curve.csv
+                if point:
+                    _write(out / "curve.csv", curve_csv_bytes(curve))
+        except LLMBudgetExceeded as err:
+            bar.close()
+            collection.close()
+            save_checkpoint()  # the state after the last finished batch; the batch in collection is dropped
+            raise LLMBudgetExceeded(err.field, err.limit, err.calls, err.cost_usd, detail=(
+                f"Training stopped during batch {batch_idx + 1}; {state_path} holds batch {batch_idx} ({frames_done} "
+                f"frames): raise {err.field} and rerun with resume=true to continue (or add llm.on_budget=fallback "
+                "to go on with the grounder-only utility)")) from None
         bar.close()
-        collector.shutdown()
+        collection.close()
     else:
-        env.close()
+        collection.close()
     stage_times["train_s"] = round(time.time() - t0, 1)
     counters = evaluator.counters.as_dict() if evaluator else None
     if evaluator:
         evaluator.close()
     return actor, distiller, reward_norm, history, counters
+
+
+def _batch_metrics(row: dict, evaluator) -> dict:
+    """The logged metrics of one batch beyond its history row (names: ``gapl.loggers.PPO_METRICS``)."""
+    out = {"collision_rate": row["crashes"] / row["episodes"] if row["episodes"] else None}
+    if evaluator is not None:
+        c = evaluator.counters.as_dict()  # cumulative over this process's training
+        out.update({"llm_calls_per_step": c["calls_per_step"], "llm_tokens_per_step": c["tokens_per_step"],
+                    "llm_cost_usd": evaluator.budget.state()["cost_usd"], "llm_cost_usd_per_step": c["cost_usd_per_step"],
+                    "llm_latency_s_per_step": c["latency_s_per_step"], "llm_fallbacks": c["fallbacks"],
+                    "llm_budget_fallbacks": c["budget_fallbacks"]})
+    return out
 
 
 def _driving(episodes: list[dict]) -> dict:
@@ -321,7 +368,43 @@ def _driving(episodes: list[dict]) -> dict:
     return driving_summary(episodes)
 
 
-def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm):
+def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm, budget=None):
+    """The final evaluation: ``eval.episodes`` deterministic episodes of one env seeded with ``10_000 + seed``
+    (each episode continues that env's random stream)."""
+    if cfg["eval"]["episodes"] == 0:
+        return [], None
+    return evaluate_policy(cfg, ckpt, actor, distiller, reward_norm, episodes=cfg["eval"]["episodes"],
+                           seed=10_000 + cfg["seed"], budget=budget)
+
+
+def curve_point(cfg: dict, ckpt, actor, distiller, reward_norm, batch: int, frames: int, budget=None) -> dict:
+    """One learning-curve row (:func:`gapl.curves.curve_row`): the current deterministic policy on the
+    ``eval.curve_episodes`` fixed episodes (env seeds :func:`gapl.curves.curve_env_seeds`, disjoint from
+    training's), by the final evaluation's code. Training's random streams (torch, numpy, ``random``)
+    are restored afterwards, so a run trains the same policy with or without curve points."""
+    import random
+
+    import numpy as np
+    import torch
+
+    from gapl.curves import curve_env_seeds, curve_row
+
+    np_state, py_state = np.random.get_state(), random.getstate()
+    try:
+        with torch.random.fork_rng(devices=[]):
+            episodes, _ = evaluate_policy(cfg, ckpt, actor, distiller, reward_norm, budget=budget,
+                                          env_seeds=curve_env_seeds(cfg["eval"]["curve_episodes"]))
+    finally:
+        np.random.set_state(np_state)
+        random.setstate(py_state)
+    return curve_row(batch, frames, episodes)
+
+
+def evaluate_policy(cfg: dict, ckpt, actor, distiller, reward_norm, *, episodes: int | None = None,
+                    seed: int | None = None, env_seeds: list[int] | None = None, budget=None):
+    """``(episode records, LLM counters)`` of the deterministic ``actor`` on a fresh one-env stack of the
+    run's preset (``Nor(r_env)`` frozen): ``episodes`` episodes of an env seeded once with ``seed``, or
+    one episode per ``env_seeds`` entry, each reset with ``reset(seed=...)``."""
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -329,17 +412,16 @@ def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm):
     from gapl.metrics import driving_metrics, goal_reached, route_reference
     from gapl.pipeline import make_gapl_env_from_config
 
-    if cfg["eval"]["episodes"] == 0:
-        return [], None
     uses_llm = cfg["preset"] in ("gapl", "wo_sim")
-    evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"])) if uses_llm else None
-    env = make_gapl_env_from_config(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=1, seed=10_000 + cfg["seed"],
+    evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"]), budget=budget) if uses_llm else None
+    env = make_gapl_env_from_config(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=1, seed=seed,
                                     update_reward_norm=False)
     env.eval()
+    resets = [{"seed": s} for s in env_seeds] if env_seeds is not None else [{}] * episodes
     episodes = []
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        for _ in range(cfg["eval"]["episodes"]):
-            td0 = env.reset()
+        for reset_kwargs in resets:
+            td0 = env.reset(**reset_kwargs)
             reference = route_reference(env, cfg["scenario"])  # the state right after this episode's reset
             td = env.rollout(10_000, actor, break_when_any_done=True, auto_reset=False, tensordict=td0)
             last = td[-1]["next"]
@@ -358,6 +440,8 @@ def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm):
             })
     env.close()
     counters = evaluator.counters.as_dict() if evaluator else None
+    if evaluator:
+        evaluator.close()
     return episodes, counters
 
 
@@ -416,7 +500,36 @@ def validate(cfg: dict):
     if p["d_model"] % 4:
         raise ConfigError(f"ppo.d_model={p['d_model']} must be a multiple of 4 (the attention heads)")
     check_int("eval.episodes", cfg["eval"]["episodes"], min_value=0)  # 0: no evaluation stage
-    return LLMConfig(**cfg["llm"])
+    from gapl.curves import check_curve_settings
+
+    check_curve_settings(cfg["eval"]["every_frames"], cfg["eval"]["curve_episodes"], p["frames_per_batch"])
+    _validate_collector(cfg)
+    check_choice("eval.video", cfg["eval"].get("video", False), (True, False))
+    check_int("eval.video_episodes", cfg["eval"].get("video_episodes", 1), min_value=1)
+    from gapl.loggers import check_logger
+
+    check_logger(cfg.get("logger", "csv"))  # a missing optional package stops here, before any work
+    llm_cfg = LLMConfig(**cfg["llm"])
+    if (llm_cfg.max_calls is not None or llm_cfg.max_cost_usd is not None) \
+            and (cfg.get("collector") or {}).get("kind", "single") != "single":
+        raise ConfigError("llm.max_calls / llm.max_cost_usd need collector.kind=single (the LLM budget is kept in "
+                          "the main process; worker processes would each have their own)")
+    return llm_cfg
+
+
+def _validate_collector(cfg: dict) -> None:
+    """``collector:`` (gapl.pipeline.CollectorConfig), also against the LLM budget caps."""
+    from gapl.config import ConfigError, check_keys
+    from gapl.pipeline import CollectorConfig
+
+    check_keys("collector", cfg["collector"], ("kind", "workers"))
+    col = CollectorConfig(**cfg["collector"])
+    llm = cfg["llm"]
+    caps = [k for k in ("max_calls", "max_cost_usd") if llm.get(k) is not None]
+    if col.kind == "multi_sync" and cfg["preset"] in ("gapl", "wo_sim") and caps:
+        raise ConfigError(f"llm.{caps[0]}={llm[caps[0]]!r} needs collector.kind=single: with collector.kind=multi_sync "
+                          "the LLM calls happen in the worker processes, where the run's budget is not enforced; "
+                          "allowed: collector.kind=single with a cap, or no cap (null)")
 
 
 STORAGE_ERRNOS = frozenset({"ENOSPC", "EDQUOT", "EROFS", "EACCES", "EPERM", "ENOTDIR", "EISDIR", "EEXIST", "EFBIG"})
@@ -454,6 +567,10 @@ def run(cfg: dict) -> dict:
     from gapl.io import remove_stale_temps
 
     llm_cfg = validate(cfg)
+    if cfg["preset"] in ("gapl", "wo_sim"):  # the LLM cache and (hosted models) one request, before any work
+        from gapl.llm.evaluator import check_provider
+
+        check_provider(llm_cfg)
     out = Path(cfg["out"])
     lock = lock_run_dir(out)
     try:
@@ -483,11 +600,35 @@ def _run_locked(cfg: dict, llm_cfg, out: Path, resume_state: dict | None) -> dic
     t = time.time()
     ckpt = stage_grounder(cfg, data, meta) if cfg["preset"] in ("gapl", "wo_llm") else None
     times["grounder_s"] = round(time.time() - t, 1)
-    actor, distiller, reward_norm, history, train_llm = stage_train(cfg, ckpt, stats, out, times, resume_state)
-    t = time.time()
-    episodes, eval_llm = stage_eval(cfg, ckpt, actor, distiller, reward_norm)
-    times["eval_s"] = round(time.time() - t, 1)
-    n = len(episodes)
+    from gapl.llm.evaluator import LLMBudget
+    from gapl.loggers import RunLogger
+
+    spent = (resume_state or {}).get("llm_budget") or {}  # a resumed run counts what the runs before it spent
+    budget = LLMBudget.from_config(llm_cfg, spent_calls=spent.get("calls", 0), spent_cost_usd=spent.get("cost_usd", 0.0))
+    logger = RunLogger(cfg.get("logger", "csv"), out)  # logs/ (CSV) + the chosen one (docs/logging.md)
+    try:
+        actor, distiller, reward_norm, history, train_llm = stage_train(cfg, ckpt, stats, out, times, resume_state,
+                                                                        budget=budget, logger=logger)
+        t = time.time()
+        episodes, eval_llm = stage_eval(cfg, ckpt, actor, distiller, reward_norm, budget=budget)
+        n = len(episodes)
+        if n:
+            logger.log({"eval_success_rate": _driving(episodes)["success_rate"],
+                        "eval_collision_rate": sum(e["crashed"] for e in episodes) / n,
+                        "eval_return_env": sum(e["return_env"] for e in episodes) / n,
+                        "eval_return_shaped": sum(e["return_shaped"] for e in episodes) / n},
+                       step=history[-1]["frames"] if history else 0)
+        videos = []
+        if cfg["eval"].get("video", False):  # MP4 + GIF of the saved policy, effects panel (gapl.video)
+            from gapl.video import record_policy_videos
+
+            videos = record_policy_videos(out / "checkpoint.pt", out / "videos",
+                                          episodes=cfg["eval"].get("video_episodes", 1),
+                                          llm_config=llm_cfg if cfg["preset"] in ("gapl", "wo_sim") else None,
+                                          budget=budget)
+        times["eval_s"] = round(time.time() - t, 1)
+    finally:
+        logger.close()
     summary = {
         "scenario": cfg["scenario"], "preset": cfg["preset"], "seed": cfg["seed"],
         "llm_backend": llm_cfg.backend if cfg["preset"] in ("gapl", "wo_sim") else None,
@@ -502,6 +643,13 @@ def _run_locked(cfg: dict, llm_cfg, out: Path, resume_state: dict | None) -> dic
         "llm_calls_per_step_train": train_llm["calls_per_step"] if train_llm else 0.0,
         "llm_cache_hit_rate_train": train_llm["cache_hit_rate"] if train_llm else None,
         "llm_fallbacks_train": train_llm["fallbacks"] if train_llm else None,
+        # tokens, cost and call latency per step (cost: litellm's accounting, 0 for the offline backends)
+        "llm_tokens_per_step_train": train_llm["tokens_per_step"] if train_llm else 0.0,
+        "llm_cost_usd_train": train_llm["cost_usd"] if train_llm else 0.0,
+        "llm_latency_s_per_step_train": train_llm["latency_s_per_step"] if train_llm else 0.0,
+        "llm_budget": {"max_calls": llm_cfg.max_calls, "max_cost_usd": llm_cfg.max_cost_usd,
+                       "on_budget": llm_cfg.on_budget, **budget.state()},
+        "videos": videos,
         "stage_seconds": times,
         "last_batch": history[-1] if history else None,
     }

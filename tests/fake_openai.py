@@ -3,11 +3,15 @@
 ``FakeOpenAI(script)`` serves ``POST /v1/chat/completions``. Each request pops the next entry of
 ``script``; after that it takes the entries of ``cycle`` in turn (if given), else ``default``:
 
-* ``"ok"``: answer with the rule-based estimator's JSON for the prompt (``n`` choices)
+* ``"ok"``: answer with the rule-based estimator's JSON for the prompt (``n`` choices); a prompt
+  that is not a GAPL prompt (gapl's provider check) gets ``{"ok": true}``
 * ``"text:<content>"``: answer with that content
 * ``"500"``, ``"429"`` (with ``Retry-After: 0``), ``"400"``: that status
 * ``"sleep:<s>"``: wait that long, then answer ``ok`` (a client timeout)
 * ``"truncate"``: send half of a valid body and close the connection
+* ``"drip:<s>"``: send the status line and headers of a valid answer, then its body one byte every
+  ``<s>`` seconds (a live server that never finishes within a client's timeout); ``disconnects``
+  counts the requests whose client hung up before the answer was complete
 """
 
 from __future__ import annotations
@@ -25,7 +29,9 @@ class FakeOpenAI:
         self.cycle = list(cycle or [])
         self.requests: list[dict] = []
         self.headers: list[dict] = []
+        self.disconnects = 0
         self._lock = threading.Lock()
+        self._stop = threading.Event()
         server = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -36,7 +42,8 @@ class FakeOpenAI:
                 try:
                     self._post()
                 except (BrokenPipeError, ConnectionResetError):  # the client gave up (timeout test)
-                    pass
+                    with server._lock:
+                        server.disconnects += 1
 
             def _post(self):
                 length = int(self.headers.get("Content-Length", 0))
@@ -53,6 +60,9 @@ class FakeOpenAI:
                 if action.startswith("sleep:"):
                     time.sleep(float(action.split(":", 1)[1]))
                     action = "ok"
+                drip = None
+                if action.startswith("drip:"):
+                    drip, action = float(action.split(":", 1)[1]), "ok"
                 if action in ("500", "429", "400"):
                     payload = json.dumps({"error": {"message": f"fake {action}", "type": "fake"}}).encode()
                     self.send_response(int(action))
@@ -70,9 +80,13 @@ class FakeOpenAI:
                     from gapl.llm.prompt import extract_online_data
 
                     prompt = body["messages"][-1]["content"]
-                    effects = rule_based_effects(extract_online_data(prompt))
-                    wrapped = body.get("response_format", {}).get("type") == "json_object"
-                    content = json.dumps({"effects": effects} if wrapped else effects)
+                    try:
+                        effects = rule_based_effects(extract_online_data(prompt))
+                    except (ValueError, KeyError):  # not a GAPL prompt (gapl's provider check): a short answer
+                        content = '{"ok": true}'
+                    else:
+                        wrapped = body.get("response_format", {}).get("type") == "json_object"
+                        content = json.dumps({"effects": effects} if wrapped else effects)
                 n = int(body.get("n") or 1)
                 payload = json.dumps({
                     "id": "chatcmpl-fake", "object": "chat.completion", "created": int(time.time()),
@@ -85,6 +99,14 @@ class FakeOpenAI:
                 self.send_header("Content-Type", "application/json")
                 self.send_header("Content-Length", str(len(payload)))
                 self.end_headers()
+                if drip is not None:
+                    self.wfile.flush()
+                    for i in range(len(payload)):
+                        if server._stop.wait(drip):
+                            return
+                        self.wfile.write(payload[i:i + 1])
+                        self.wfile.flush()
+                    return
                 if action == "truncate":
                     self.wfile.write(payload[: len(payload) // 2])
                     self.wfile.flush()
@@ -102,5 +124,6 @@ class FakeOpenAI:
         return self
 
     def __exit__(self, *exc):
+        self._stop.set()
         self.httpd.shutdown()
         self.httpd.server_close()

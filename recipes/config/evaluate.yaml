@@ -29,7 +29,14 @@ llm:
   cache_path: artifacts/llm_cache.sqlite
   quantize: false
   concurrency: 4
+  max_answer_chars: 100000 # longer answers are invalid (a parse failure), never read
+  max_calls: null          # cap on litellm calls (needs workers=1; null: none; docs/logging.md)
+  max_cost_usd: null       # cap on the spent cost [USD] (litellm's cost accounting; offline backends cost 0)
+  on_budget: stop          # at a cap: stop (error naming the cap) | fallback (marked fallback, counted)
 out: runs/evaluate/${scenario}-${planner}
+video: false               # MP4 + GIF per selected episode in <out>/videos, effects panel beside the road (gapl.video)
+video_episodes: 1          # video=true: episodes 0..video_episodes-1 of each seed get one
+video_fps: 4               # frames (decisions) per second of the videos
 progress: true
 
 hydra:

@@ -7,6 +7,7 @@ seed: 0
 out: runs/gapl_ppo/${scenario}-${preset}-s${seed}
 resume: false              # continue from <out>/checkpoint.pt
 checkpoint_every: 4        # batches between checkpoints
+logger: csv                # csv | tensorboard | wandb | mlflow (offline, files in out; <out>/logs CSV always; docs/logging.md)
 env:
   vehicles_count: 10       # N
   knobs: {}                # lanes_count, vehicles_density, ... (gapl.envs.scenario_config)
@@ -29,10 +30,14 @@ llm:
   quantize: false
   concurrency: 4
   api_base: null           # OpenAI-compatible server for openai/<name> models; keys come from the environment
-  timeout: 30.0            # seconds per request
+  timeout: 30.0            # seconds one request may take as a whole (wall clock, answer included)
+  max_answer_chars: 100000 # longer answers are invalid (a parse failure), never read
   num_retries: 3           # transport retries per request (exponential backoff, Retry-After honoured)
   max_failure_ratio: 0.5   # stop when more than this share of the last failure_window states fell back
   failure_window: 50
+  max_calls: null          # cap on litellm calls of the whole run (retries included; null: none; docs/logging.md)
+  max_cost_usd: null       # cap on the spent cost [USD] (litellm's cost accounting; offline backends cost 0)
+  on_budget: stop          # at a cap: stop (checkpoint + error naming the cap) | fallback (grounder-only utility, counted)
 decision:
   alpha: 0.9               # distiller weight
   utility_baseline: actions  # actions: psi(o[a]) - mean_b psi(o[b]); none: psi(o[a]) as written (docs/decision.md)
@@ -61,8 +66,22 @@ ppo:
   seq_len: 4               # frames seen by the Transformer policy
   d_model: 64
   max_grad_norm: 0.5
+collector:                 # how training batches are collected (gapl.pipeline.TrainingCollection); on-policy either way:
+                           # each batch of ppo.frames_per_batch frames comes from the current policy, the update runs
+                           # while no env steps, the next batch starts from the updated weights
+  kind: multi_sync         # multi_sync: TorchRL MultiSyncCollector, `workers` processes each stepping num_envs/workers
+                           # envs with the env-side stages and a policy copy synced every batch, distiller + shaped
+                           # reward in the main process (fastest here, docs/benchmarks.md) | single: one Collector over
+                           # ParallelEnv(num_envs), the whole stack in the main process (needed for llm.max_calls/max_cost_usd)
+  workers: 2               # most multi_sync worker processes (the largest divisor of ppo.num_envs up to it; 2 cores here)
 eval:
   episodes: 8              # deterministic evaluation episodes (0: none)
+  every_frames: 0          # learning curve: also evaluate every so many training frames (and at frame 0) and
+                           # append a row to <out>/curve.csv; a multiple of ppo.frames_per_batch; 0: final only
+  curve_episodes: 8        # episodes per curve point, fixed env seeds = recipes/evaluate.py seeds=[10000]
+                           # (gapl.curves.curve_env_seeds; docs/learning_curves.md)
+  video: false             # MP4 + GIF of the saved policy in <out>/videos, effects panel beside the road (gapl.video)
+  video_episodes: 1        # eval.video=true: how many episodes get a video
 progress: true
 
 hydra:

@@ -1,0 +1,220 @@
+"""collector.kind=multi_sync (gapl.pipeline.TrainingCollection): the same batches, rewards and counters as
+the in-process stack, the current policy in every batch, checkpoints and resume; batched cache writes."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _grounder(tmp_path):
+    from gapl.envs import FEATURES
+    from gapl.grounder import GrounderConfig, build_grounder
+    from gapl.grounder_train import save_grounder
+
+    ckpt = tmp_path / "g.pt"
+    torch.manual_seed(0)
+    save_grounder(ckpt, build_grounder(GrounderConfig(n_vehicles=5, d_model=16)), {"scenario": "merge",
+                                                                                 "features": list(FEATURES)})
+    return ckpt
+
+
+def _cfg(**collector):
+    return {"scenario": "merge", "preset": "gapl", "seed": 0,
+            "decision": {"alpha": 0.9, "utility_baseline": "actions", "env_reward_norm": "running", "w_llm": 0.3,
+                         "w_gro": 0.6, "w_env": 0.1, "top_n": 5},
+            "warmup": {"horizon": 10}, "ppo": {"seq_len": 4, "num_envs": 2}, "env": {"vehicles_count": 5, "knobs": {}},
+            "llm": {"cache_path": None}, "collector": collector}
+
+
+def _cycle_policy():
+    step = [0]
+
+    def policy(td):
+        td.set("action", torch.full(td.batch_size, step[0] % 5, dtype=torch.int64))
+        step[0] += 1
+        return td
+
+    return policy
+
+
+def test_reward_stages_in_main_process_equal_the_in_env_stack(tmp_path):
+    """multi_sync's split (env side in workers, distiller + shaped reward after collection) gives the
+    single stack's rewards bit for bit, across episode ends, and the same Nor(r_env) statistics."""
+    from gapl.grounder_train import load_grounder
+    from gapl.pipeline import RewardStages, make_gapl_env_from_config
+    from gapl.transforms import ENV_REWARD_KEY, U_GRO_KEY, U_LLM_KEY
+    from gapl.utility import Distiller, RunningNorm
+
+    ckpt = _grounder(tmp_path)
+    g, _ = load_grounder(ckpt)
+    distiller = Distiller(g.target_mean, g.target_std)
+    cfg = _cfg(kind="multi_sync", workers=1)
+    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+
+    norms, batches = [], []
+    for split in (False, True):
+        norm = RunningNorm()
+        ev = LLMEffectEvaluator(LLMConfig(cache_path=None))
+        env = make_gapl_env_from_config(cfg, ckpt, distiller, norm, ev, num_envs=2, seed=3, batched="serial",
+                                        reward_stages=not split)
+        td = env.rollout(45, _cycle_policy(), break_when_any_done=False)  # [2, 45], several episodes
+        env.close()
+        if split:
+            stages = RewardStages(cfg, distiller, norm)
+            td = torch.cat([stages(td[:, :20].clone()), stages(td[:, 20:].clone())], dim=1)  # two batches
+        norms.append(norm.state_dict())
+        batches.append(td)
+    full, split = batches
+    assert bool(full["next", "done"].any())  # an episode ended inside the rollout
+    for key in ("reward", ENV_REWARD_KEY, U_LLM_KEY, U_GRO_KEY, "episode_reward", ("gapl", "episode_env_reward")):
+        key = ("next", *((key,) if isinstance(key, str) else key))
+        assert torch.equal(full[key], split[key]), key
+    assert torch.equal(full["episode_reward"], split["episode_reward"])
+    assert all(torch.equal(norms[0][k], norms[1][k]) for k in norms[0])
+    assert float(norms[1]["count"]) == 90
+
+
+def test_multi_sync_batches_come_from_the_current_policy(tmp_path):
+    """Frames per batch as asked, [num_envs, T] batches, and the weights of the update before each batch."""
+    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+    from gapl.pipeline import CollectorConfig, TrainingCollection
+    from gapl.policy import make_actor_critic
+    from gapl.utility import Distiller, RunningNorm
+
+    ckpt = _grounder(tmp_path)
+    cfg = _cfg(kind="multi_sync", workers=2)
+    from gapl.grounder_train import load_grounder
+
+    g, _ = load_grounder(ckpt)
+    ev = LLMEffectEvaluator(LLMConfig(cache_path=None))
+    col = TrainingCollection(cfg, ckpt, Distiller(g.target_mean, g.target_std), RunningNorm(), ev,
+                             collector=CollectorConfig(**cfg["collector"]), seed=0)
+    n_obs = col.env.observation_spec["observation"].shape[-2:]
+    actor, _ = make_actor_critic(col.env.action_spec, 4, n_obs[0], n_obs[1], d_model=16)
+    with torch.no_grad():
+        actor(col.probe())
+    try:
+        shapes, actions = [], []
+        for i, batch in enumerate(col.collector(actor, 16, 48)):
+            batch = col.postprocess(batch)
+            shapes.append(tuple(batch.shape))
+            actions.append(batch["action"])
+            with torch.no_grad():  # "the update": the policy now always picks action 3 (FASTER)
+                last = [m for m in actor.modules() if isinstance(m, torch.nn.Linear)][-1]
+                last.weight.zero_()
+                last.bias.copy_(torch.tensor([-50.0, -50.0, -50.0, 50.0, -50.0]) * (i + 1))
+    finally:
+        col.close()
+    assert shapes == [(2, 8)] * 3 and col.workers == 2
+    assert CollectorConfig("multi_sync", 2).workers_for(1) == 1 and CollectorConfig("multi_sync", 4).workers_for(6) == 3
+    assert not bool((actions[0] == 3).all())  # the initial policy samples
+    assert bool((actions[1] == 3).all()) and bool((actions[2] == 3).all())
+    # the workers' LLM counters reached the main evaluator: every state once (resets, steps)
+    c = ev.counters
+    assert c.steps >= 2 + 48 and c.calls == c.cache_misses == c.steps and c.fallbacks == 0
+
+
+def test_batched_cache_writes_keep_lookups_and_counters_exact(tmp_path):
+    from gapl.llm.cache import ResponseCache
+    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+    from gapl.pipeline import make_gapl_env
+
+    cache = ResponseCache(tmp_path / "c.sqlite")
+    with cache.batched():
+        cache.put("k1", "m", {"texts": ["a"]})
+        assert cache.lookup("k1") == ({"texts": ["a"]}, False) and len(cache) == 0  # queued, found, not written
+        with cache.batched():
+            cache.put("k2", "m", {"texts": ["b"]})
+        assert len(cache) == 0  # nested: written at the end of the outer block
+    assert len(cache) == 2 and cache.get("k2") == {"texts": ["b"]} and cache.stats["hits"] == 2
+    cache.close()
+
+    counters = []
+    for _ in range(2):  # the same seeded rollout twice on one cache: misses first, then hits only
+        ev = LLMEffectEvaluator(LLMConfig(cache_path=str(tmp_path / "llm.sqlite")))
+        env = make_gapl_env("merge", preset="wo_sim", num_envs=2, vehicles_count=5, seed=1, evaluator=ev,
+                            batched="serial", reward_stages=False)
+        td = env.rollout(12, _cycle_policy(), break_when_any_done=False)
+        env.close()
+        counters.append(ev.counters)
+        n = len(ResponseCache(tmp_path / "llm.sqlite"))
+        ev.close()
+    first, second = counters
+    resets = int(td["next", "done"].sum())
+    assert first.steps == second.steps == 2 + 24 + resets
+    assert first.cache_hits + first.cache_misses == first.steps  # every state counted once
+    assert first.calls == first.cache_misses == n and first.cache_misses > 0
+    assert second.calls == 0 and second.cache_misses == 0 and second.cache_hits == first.cache_hits + first.cache_misses
+
+
+def _tiny(tmp_path, *extra):
+    return [sys.executable, str(ROOT / "recipes" / "gapl_ppo.py"), "scenario=merge", f"out={tmp_path / 'run'}",
+            "warmup.samples=40", "warmup.workers=1", f"warmup.out={tmp_path / 'wu'}", f"grounder.out={tmp_path / 'g'}",
+            "grounder.max_epochs=2", "ppo.num_envs=2", "ppo.frames_per_batch=32", "ppo.minibatch=16", "ppo.epochs=1",
+            "eval.episodes=0", f"llm.cache_path={tmp_path / 'c.sqlite'}", "progress=false", "env.vehicles_count=5",
+            "ppo.d_model=16", "collector.kind=multi_sync", "collector.workers=2", *extra]
+
+
+def test_multi_sync_run_counts_frames_and_llm_states_and_writes_a_loadable_checkpoint(tmp_path):
+    from gapl.policy import make_actor_critic
+
+    res = subprocess.run(_tiny(tmp_path, "ppo.total_frames=64", "checkpoint_every=1"), cwd=ROOT, capture_output=True,
+                         text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = tmp_path / "run"
+    summary = json.loads((out / "summary.json").read_text())
+    history = json.loads((out / "history.json").read_text())
+    assert summary["frames"] == 64 and [h["frames"] for h in history] == [32, 64]
+    llm = summary["llm_train"]
+    episodes = sum(h["episodes"] for h in history)
+    # every evaluated state once: the 2 first resets, the 64 steps, one reset per finished episode
+    assert llm["steps"] == 2 + 64 + episodes
+    assert llm["cache_hits"] + llm["cache_misses"] == llm["steps"] and llm["calls"] == llm["cache_misses"]
+    assert llm["fallbacks"] == 0
+    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert state["frames"] == 64 and state["batch"] == 2 and float(state["reward_norm"]["count"]) == 64
+    from torchrl.data import Categorical
+
+    actor, _ = make_actor_critic(Categorical(5), 4, 5, 5, d_model=16)
+    actor(__import__("tensordict").TensorDict({"observation_stack": torch.zeros(4, 5, 5)}, []))
+    actor.load_state_dict(state["actor"])
+
+
+def test_multi_sync_run_killed_then_resumed(tmp_path):
+    cmd = _tiny(tmp_path, "preset=wo_distiller", "ppo.total_frames=128", "checkpoint_every=1")
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    state_path = tmp_path / "run" / "checkpoint.pt"
+    try:
+        deadline = time.time() + 600
+        while not state_path.exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.2)
+        assert state_path.exists(), "no checkpoint before the kill"
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the run and its collector workers
+        proc.wait()
+    done = torch.load(state_path, weights_only=False)["frames"]
+    assert 32 <= done < 128
+    res = subprocess.run(_tiny(tmp_path, "preset=wo_distiller", "ppo.total_frames=128", "checkpoint_every=1",
+                               "resume=true"), cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    history = json.loads((tmp_path / "run" / "history.json").read_text())
+    assert [h["frames"] for h in history] == list(range(32, 129, 32))
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["frames"] == 128
+
+
+@pytest.mark.parametrize("override,match", [("collector.kind=async", "collector.kind='async'"),
+                                            ("collector.workers=0", "collector.workers=0"),
+                                            ("+collector.speed=1", "unknown key(s) ['speed']")])
+def test_bad_collector_config_fails_before_work(tmp_path, override, match):
+    res = subprocess.run(_tiny(tmp_path, override), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and match in res.stderr
+    assert not (tmp_path / "wu").exists()
