@@ -1,7 +1,7 @@
 """Reliability (issue 6): bad LLM output, provider faults, kills, concurrent caches, bad configs,
 determinism and secrets. docs/reliability.md lists what each test injects and the counts.
 
-Every test that injects faults adds them to ``FAULTS`` (class -> [injected, survived, data lost]);
+Every test that injects faults adds them to ``fault_counts.FAULTS`` (class -> [injected, survived, data lost]);
 with ``GAPL_FAULT_REPORT=<file>`` the totals of the session are written there as JSON.
 """
 
@@ -28,31 +28,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from fake_openai import FakeOpenAI
+from fault_counts import count
 from gapl.actions import ACTION_NAMES, PAPER_ACTION_NAMES, action_index
 from gapl.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
-FAULTS: dict[str, list[int]] = collections.defaultdict(lambda: [0, 0, 0])
-
-
-def count(fault: str, injected: int, survived: int, lost: int = 0) -> None:
-    row = FAULTS[fault]
-    row[0] += injected
-    row[1] += survived
-    row[2] += lost
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _fault_report():
-    yield
-    path = os.environ.get("GAPL_FAULT_REPORT")
-    if path:
-        old = json.loads(Path(path).read_text()) if Path(path).exists() else {}
-        for k, v in FAULTS.items():
-            old[k] = [a + b for a, b in zip(old.get(k, [0, 0, 0]), v)]
-        Path(path).write_text(json.dumps(old, indent=1, sort_keys=True))
-
-
 def load_recipe(name: str):
     spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)

@@ -3,13 +3,12 @@ memmaps, metadata and chunks; damaged grounder checkpoints and training states; 
 an artifact directory; signals to the warm-up's main process. Real files, real processes, real
 signals. docs/reliability.md lists what each test injects.
 
-Every test that injects faults adds them to ``FAULTS`` (class -> [injected, survived, data lost]);
+Every test that injects faults adds them to ``fault_counts.FAULTS`` (class -> [injected, survived, data lost]);
 with ``GAPL_FAULT_REPORT=<file>`` the totals are added to that JSON file (as tests/test_reliability.py does).
 """
 
 from __future__ import annotations
 
-import collections
 import importlib.util
 import json
 import logging
@@ -27,33 +26,13 @@ import numpy as np
 import pytest
 import torch
 
+from fault_counts import count
 from gapl.locks import DirLock, LockedError
 from gapl.warmup import WarmupConfig, WarmupDataError, chunk_path, generate_warmup, load_warmup
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(scenario="merge", horizon=2, vehicles_count=5, max_episode_steps=4, seed=5, workers=1)
 SAMPLES = 50  # 10 states: 3 episodes of at most 4 steps
-FAULTS: dict[str, list[int]] = collections.defaultdict(lambda: [0, 0, 0])
-
-
-def count(fault: str, injected: int, survived: int, lost: int = 0) -> None:
-    row = FAULTS[fault]
-    row[0] += injected
-    row[1] += survived
-    row[2] += lost
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _fault_report():
-    yield
-    path = os.environ.get("GAPL_FAULT_REPORT")
-    if path:
-        old = json.loads(Path(path).read_text()) if Path(path).exists() else {}
-        for k, v in FAULTS.items():
-            old[k] = [a + b for a, b in zip(old.get(k, [0, 0, 0]), v)]
-        Path(path).write_text(json.dumps(old, indent=1, sort_keys=True))
-
-
 def load_recipe(name: str):
     spec = importlib.util.spec_from_file_location(f"recipe_{name}_data", ROOT / "recipes" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)

@@ -4,13 +4,12 @@ Real components only: real sqlite files (damaged byte by byte), real subprocesse
 cache at the same moment, a real HTTP server on 127.0.0.1 (``fake_openai.FakeOpenAI``) that drips
 its answer or answers with hostile JSON, and the recipes as a user runs them.
 
-Every test that injects faults adds them to ``FAULTS`` (class -> [injected, survived, data lost]);
+Every test that injects faults adds them to ``fault_counts.FAULTS`` (class -> [injected, survived, data lost]);
 with ``GAPL_FAULT_REPORT=<file>`` the totals are added to that JSON file (as tests/test_reliability.py does).
 """
 
 from __future__ import annotations
 
-import collections
 import importlib.util
 import json
 import logging
@@ -28,31 +27,11 @@ import numpy as np
 import pytest
 
 from fake_openai import FakeOpenAI
+from fault_counts import count
 from gapl.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
-FAULTS: dict[str, list[int]] = collections.defaultdict(lambda: [0, 0, 0])
 KEY = "sk-test-RELIABILITY-LLM-0123456789"
-
-
-def count(fault: str, injected: int, survived: int, lost: int = 0) -> None:
-    row = FAULTS[fault]
-    row[0] += injected
-    row[1] += survived
-    row[2] += lost
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _fault_report():
-    yield
-    path = os.environ.get("GAPL_FAULT_REPORT")
-    if path:
-        old = json.loads(Path(path).read_text()) if Path(path).exists() else {}
-        for k, v in FAULTS.items():
-            old[k] = [a + b for a, b in zip(old.get(k, [0, 0, 0]), v)]
-        Path(path).write_text(json.dumps(old, indent=1, sort_keys=True))
-
-
 @pytest.fixture
 def fake_key(monkeypatch):
     monkeypatch.setenv("OPENAI_API_KEY", KEY)
