@@ -42,7 +42,7 @@ decision:
   alpha: 0.9               # distiller weight
   utility_baseline: actions  # actions: psi(o[a]) - mean_b psi(o[b]); none: psi(o[a]) as written (docs/decision.md)
   env_reward_norm: running # Nor(r_env) in u_llm / u_gro: running (standardised, statistics of the training steps)
-                           # | none (raw r_env: what runs made before 2026-12-15 got; docs/decision.md)
+                           # | none (the raw r_env; docs/decision.md)
   w_llm: 0.3               # shaped reward weights (Appendix F, best)
   w_gro: 0.6
   w_env: 0.1
