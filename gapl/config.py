@@ -70,3 +70,16 @@ def check_keys(field: str, given: Mapping[str, Any], allowed: Iterable[str]) -> 
     unknown = sorted(set(given) - set(allowed))
     if unknown:
         raise ConfigError(f"{field}: unknown key(s) {unknown}; allowed keys: {allowed}")
+
+
+def flatten_keys(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested mappings to dotted keys (``{"env": {"vehicles_count": 5}}`` -> ``{"env.vehicles_count": 5}``);
+    an empty mapping stays one value."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, Mapping) and v:
+            out.update(flatten_keys(v, key))
+        else:
+            out[key] = v
+    return out

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gapl.config import ConfigError, check_choice, check_int, check_keys
+from gapl.config import ConfigError, check_choice, check_int, check_keys, flatten_keys
 
 # ------------------------------------------------------------------------------ evaluation episodes
 
@@ -194,20 +194,8 @@ class CurvesConfig:
     main: dict[str, dict[str, Any]] = field(default_factory=dict)  # the composed gapl_ppo config per scenario
 
 
-def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Nested dicts to dotted keys (``{"env": {"vehicles_count": 5}}`` -> ``{"env.vehicles_count": 5}``)."""
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}.{k}" if prefix else str(k)
-        if isinstance(v, dict) and v:
-            out.update(flatten(v, key))
-        else:
-            out[key] = v
-    return out
-
-
 def _for_scenario(overrides: dict[str, Any], scenario: str) -> dict[str, Any]:
-    return {k: v.replace("{scenario}", scenario) if isinstance(v, str) else v for k, v in flatten(overrides).items()}
+    return {k: v.replace("{scenario}", scenario) if isinstance(v, str) else v for k, v in flatten_keys(overrides).items()}
 
 
 def _cli_value(v: Any) -> str:
@@ -280,7 +268,7 @@ def validate(raw: dict[str, Any]) -> CurvesConfig:
     for key in ("train", "evaluate"):
         if not isinstance(raw[key], dict):
             raise ConfigError(f"{key}={raw[key]!r} must be a mapping of overrides, e.g. {{env.vehicles_count: 5}}")
-    fixed = sorted(set(flatten(raw["train"])) & set(FIXED_TRAIN_KEYS))
+    fixed = sorted(set(flatten_keys(raw["train"])) & set(FIXED_TRAIN_KEYS))
     if fixed:
         raise ConfigError(f"train: {fixed} are set by the plan; use the top-level fields instead "
                           "(scenarios, variants, seeds, frames, every_frames, curve_episodes, runs)")

@@ -25,7 +25,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from gapl.config import ConfigError
+from gapl.config import ConfigError, flatten_keys
 
 CHECKPOINT_NAME = "checkpoint.pt"
 HISTORY_NAME = "history.json"
@@ -105,19 +105,6 @@ def read_history(path: str | os.PathLike, *, fix: str) -> list[dict[str, Any]]:
     return rows
 
 
-def _flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:
-    if not isinstance(cfg, dict):
-        return {prefix: cfg}
-    out: dict[str, Any] = {}
-    for k, v in cfg.items():
-        key = f"{prefix}.{k}" if prefix else str(k)
-        if isinstance(v, dict) and v:
-            out.update(_flatten(v, key))
-        else:
-            out[key] = v
-    return out
-
-
 _MISSING = object()
 
 
@@ -136,7 +123,7 @@ def config_differences(stored: dict[str, Any], current: dict[str, Any]) -> list[
     whose value differs between the checkpoint's config and the current one (``(not set)`` where
     a config lacks it); :data:`RESUME_FREE` keys are ignored."""
     keys = set(resume_keys(stored.get("preset", ""))) | set(resume_keys(current.get("preset", "")))
-    old, new = _flatten(stored), _flatten(current)
+    old, new = flatten_keys(stored), flatten_keys(current)
     if old.get("eval.every_frames", 0) or new.get("eval.every_frames", 0):
         keys |= set(RESUME_KEYS_CURVE)
 
