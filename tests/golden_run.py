@@ -2,7 +2,7 @@
 
 ``tests/test_golden_run.py`` compares them with ``tests/data/golden_run.json``, recorded with the
 code before the package layout of 2026-12 moved modules: the same seeds must give the same warm-up
-data, grounder weights, first PPO batches and final actor. The run uses ``collector.kind=single``:
+data, grounder weights, first PPO batches and final actor. The run uses ``collector.kind=single`` and ``OMP_NUM_THREADS=1``:
 with ``multi_sync`` the first batch is identical run to run but later ones depend on which worker
 delivers first. Regenerate the file only for a change that is meant to alter results:
 ``python tests/golden_run.py --write``.
@@ -40,7 +40,7 @@ def fingerprints(tmp: Path) -> dict:
     from tensordict import TensorDict
 
     res = subprocess.run(command(tmp), cwd=ROOT, capture_output=True, text=True, timeout=900,
-                         env={**os.environ, "LITELLM_LOCAL_MODEL_COST_MAP": "True"})
+                         env={**os.environ, "LITELLM_LOCAL_MODEL_COST_MAP": "True", "OMP_NUM_THREADS": "1"})
     if res.returncode != 0:
         raise RuntimeError(res.stderr[-3000:])
     data = TensorDict.load_memmap(tmp / "wu" / "data")
