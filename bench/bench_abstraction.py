@@ -28,7 +28,7 @@ def record(scenario: str, steps: int, seed: int = 0):
     import torch
 
     from gapl.envs import make_env, scenario_metadata
-    from gapl.transforms.llm import SCENE_KEYS
+    from gapl.llm.transform import SCENE_KEYS
 
     meta = scenario_metadata(scenario)
     env = make_env(scenario)

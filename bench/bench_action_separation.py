@@ -9,7 +9,7 @@ action the grounder's psi ranks first in every warm-up state. Is that the ground
 noisy K = 1 targets, or is that action psi-best in (almost) every state anyway?
 
 A warm-up set is generated with K = ``--rollouts`` stochastic rollouts per (state, action)
-(``gapl.warmup``, random policy, seed 0, L = 10, both cores) into a temporary directory. psi uses
+(``gapl.effects.warmup``, random policy, seed 0, L = 10, both cores) into a temporary directory. psi uses
 the normalisation statistics of ``--reference`` (the K = 1 warm-up set the grounder was trained
 on). Its episodes are seeded like the reference's, so the first states coincide; states are
 matched on (episode, step) and on the observation. Printed per action: the share of states where
@@ -33,9 +33,9 @@ def main() -> None:
     import torch
 
     from gapl.actions import ACTION_NAMES
-    from gapl.grounder_train import load_grounder, predict
-    from gapl.utility import psi
-    from gapl.warmup import WarmupConfig, generate_warmup, load_warmup
+    from gapl.grounder.train import load_grounder, predict
+    from gapl.decision.utility import psi
+    from gapl.effects.warmup import WarmupConfig, generate_warmup, load_warmup
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="highway")

@@ -97,7 +97,7 @@ def _states(scenario, n, seed):
 
 
 def bench_rollouts(scenario, n_states, horizon, seed=0, barrier=None):
-    from gapl.rollouts import RolloutConfig, simulate_effects
+    from gapl.effects.rollouts import RolloutConfig, simulate_effects
 
     cfg = RolloutConfig(horizon=horizon)
     states = _states(scenario, n_states, seed)

@@ -65,8 +65,8 @@ def main():
     import torch
 
     from gapl.envs import FEATURES
-    from gapl.grounder import GrounderConfig, build_grounder
-    from gapl.grounder_train import load_grounder, save_grounder
+    from gapl.grounder.model import GrounderConfig, build_grounder
+    from gapl.grounder.train import load_grounder, save_grounder
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", default=None)

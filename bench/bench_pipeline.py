@@ -76,9 +76,9 @@ def main():
     import torch
 
     from gapl.envs import FEATURES
-    from gapl.grounder import GrounderConfig, build_grounder
-    from gapl.grounder_train import save_grounder
-    from gapl.policy import make_actor_critic
+    from gapl.grounder.model import GrounderConfig, build_grounder
+    from gapl.grounder.train import save_grounder
+    from gapl.decision.policy import make_actor_critic
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenarios", nargs="+", default=["highway", "merge", "roundabout", "intersection"])

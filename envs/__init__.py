@@ -1,29 +1,6 @@
-"""GAPL scenarios as TorchRL envs (installed as ``gapl.envs``)."""
+"""Top-level entry point for the scenarios: a re-export of :mod:`gapl.envs` (the code lives in
+``gapl/envs/``). Importable from the repository root (``import envs``); installed code imports
+``gapl.envs``."""
 
-from gapl.envs.scenarios import (
-    FEATURES,
-    INFO_KEYS,
-    REWARD_COMPONENTS,
-    SCENARIOS,
-    GAPLInfoWrapper,
-    highway_core,
-    make_env,
-    make_gym_env,
-    observation_ranges,
-    scenario_config,
-    scenario_metadata,
-)
-
-__all__ = [
-    "FEATURES",
-    "INFO_KEYS",
-    "REWARD_COMPONENTS",
-    "SCENARIOS",
-    "GAPLInfoWrapper",
-    "highway_core",
-    "make_env",
-    "make_gym_env",
-    "observation_ranges",
-    "scenario_config",
-    "scenario_metadata",
-]
+from gapl.envs import *  # noqa: F403
+from gapl.envs import __all__  # noqa: F401

@@ -1,21 +1,27 @@
 """GAPL: Grounded Action-effect Policy Learning, as a TorchRL pipeline.
 
-Where each paper component lives:
+Paper section -> subpackage (each subpackage's docstring lists its modules):
 
-* action table ............ :mod:`gapl.actions`
-* scenarios (envs) ........ :mod:`gapl.envs` (folder ``envs/``)
-* effect functions G ...... :mod:`gapl.effects`
-* simulator rollouts o^SIM  :mod:`gapl.rollouts`
-* warm-up dataset ......... :mod:`gapl.warmup`
-* grounder GRO_phi ........ :mod:`gapl.grounder`, :mod:`gapl.grounder_train`
-* LLM Effect Evaluator .... :mod:`gapl.llm`
-* utility psi, distiller .. :mod:`gapl.utility`; policy :mod:`gapl.policy`; stack :mod:`gapl.pipeline`
-* transforms .............. :mod:`gapl.transforms` (folder ``transforms/``)
-* evaluation .............. :mod:`gapl.metrics`, :mod:`gapl.planners`, :mod:`gapl.shaped_return`
-* advice benchmark ........ :mod:`gapl.advice` (the effects of the 5 actions against simulator truth)
-* experiments ............. :mod:`gapl.tables`, :mod:`gapl.curves` (learning curves)
-* infrastructure .......... :mod:`gapl.io`, :mod:`gapl.locks`, :mod:`gapl.runs`, :mod:`gapl.loggers`,
-  :mod:`gapl.video`, :mod:`gapl.envs.fast_sim` (the exact fast simulator)
+==========================================  =====================================================
+Preliminary: meta-actions, effects G        :mod:`gapl.actions`, :mod:`gapl.effects.functions`
+Experimental Settings (scenarios, App. A)   :mod:`gapl.envs` (exact fast simulator: :mod:`gapl.envs.fast_sim`)
+LLM-based Effect Evaluator (App. B prompt)  :mod:`gapl.llm` (transform: :mod:`gapl.llm.transform`)
+Simulation-based Effect Grounder            :mod:`gapl.effects` (rollouts o^SIM, warm-up set),
+                                            :mod:`gapl.grounder` (model, training, transform)
+Effect-Aware Decision Maker                 :mod:`gapl.decision` (psi, distiller, shaped reward,
+                                            policy, presets)
+Joint Training (PPO + distiller)            :mod:`gapl.decision` (pipeline, training loop)
+Experiments (Tables 1-3, Fig. 3, App. F)    :mod:`gapl.evaluation` (metrics, planners, advice
+                                            benchmark), :mod:`gapl.experiments` (tables, curves)
+==========================================  =====================================================
+
+All transforms in one import: :mod:`gapl.transforms`. Infrastructure: :mod:`gapl.config` (errors
+and checks), :mod:`gapl.io` (atomic files), :mod:`gapl.locks`, :mod:`gapl.runs` (a run's checkpoint),
+:mod:`gapl.loggers`, :mod:`gapl.video`. Old flat module paths still import (:mod:`gapl._moved`).
 """
+
+from gapl import _moved
+
+_moved.install()
 
 __version__ = "0.1.0"

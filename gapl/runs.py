@@ -5,10 +5,10 @@ history: one row per PPO batch up to the checkpoint), ``history.json`` (a readab
 history, rewritten after every checkpoint and on resume) and ``logs/`` (TorchRL CSV logs, one
 ``<step>,<value>`` row per batch, the step being the frame count). With ``eval.every_frames`` > 0
 the checkpoint also holds the learning ``curve`` (one row per evaluation point up to the checkpoint)
-and ``curve.csv`` is rewritten from it on resume (:mod:`gapl.curves`).
+and ``curve.csv`` is rewritten from it on resume (:mod:`gapl.experiments.curves`).
 
-Every reader of a run's checkpoint (the resume of the main job, ``gapl.planners``,
-``gapl.shaped_return``, ``recipes/evaluate.py``) goes through :func:`load_run_checkpoint`, so a
+Every reader of a run's checkpoint (the resume of the main job, ``gapl.evaluation.planners``,
+``gapl.evaluation.shaped_return``, ``recipes/evaluate.py``) goes through :func:`load_run_checkpoint`, so a
 truncated or garbage file is a :class:`DamagedFileError` (a ``ConfigError``: recipes print
 ``error: ...`` and exit with code 2) naming the file and what to do, never a raw unpickling error.
 

@@ -10,7 +10,7 @@ dummy driver is turned back on for the viewer). Each frame is the road image wit
 * for each of the 5 meta-actions, the LLM's (blue, upper bar) and the grounder's (orange, lower
   bar) effects -- reward, crash probability, energy, comfort -- as signed bars from each column's
   centre, scaled per frame by the largest absolute value of that column (shown in its header), and
-  psi of each source (:func:`gapl.utility.psi` with the grounder's warm-up statistics);
+  psi of each source (:func:`gapl.decision.utility.psi` with the grounder's warm-up statistics);
 * the taken action's row highlighted. A planner without effects (``idm_mobil``, ``random``) gets
   the step, speed and action only.
 
@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from gapl.actions import ACTION_NAMES, N_ACTIONS
-from gapl.effects import EFFECT_NAMES
+from gapl.effects.functions import EFFECT_NAMES
 
 PANEL_WIDTH = 400
 """Width [px] of the panel beside the road."""
@@ -252,7 +252,7 @@ class EffectProbe:
     def __init__(self, scenario: str, *, llm_config: Any = None, grounder: str | None = None,
                  vehicles_count: int = 10, env_knobs: dict[str, Any] | None = None, horizon: int = 10,
                  budget: Any = None):
-        from gapl.planners import _Grounder, _LLMEffects
+        from gapl.evaluation.planners import _Grounder, _LLMEffects
 
         self.llm = _LLMEffects(scenario, llm_config, horizon, dict(env_knobs or {})) if llm_config is not None else None
         if self.llm is not None and budget is not None:
@@ -342,12 +342,12 @@ def record_policy_videos(checkpoint: str | os.PathLike, out_dir: str | os.PathLi
                          llm_config: Any = None, budget: Any = None, fps: int = 4, max_steps: int | None = None,
                          seed: int | None = None) -> list[dict[str, Any]]:
     """Videos of ``episodes`` episodes of a ``recipes/gapl_ppo.py`` checkpoint's policy (deterministic,
-    through :class:`gapl.planners.PolicyPlanner`), ``<out_dir>/eval-e<k>.mp4`` (and .gif), with the
+    through :class:`gapl.evaluation.planners.PolicyPlanner`), ``<out_dir>/eval-e<k>.mp4`` (and .gif), with the
     run's LLM (``llm_config``) and grounder effects in the panel. Env seeds: those of
     ``recipes/evaluate.py seeds=[<seed>]`` (default the run's seed). Returns one dict per video
     (paths, frames, steps, crashed, env_seed)."""
     from gapl.envs import make_gym_env
-    from gapl.planners import load_policy_checkpoint, make_planner
+    from gapl.evaluation.planners import load_policy_checkpoint, make_planner
 
     _, run_cfg = load_policy_checkpoint(checkpoint)
     scenario, e = run_cfg["scenario"], run_cfg["env"]

@@ -1,11 +1,11 @@
 """The advice benchmark: ``python recipes/advice_report.py scenarios=[highway,merge] grounder=<grounder.pt>``.
 
 For each scenario: generate (or reuse, resume, extend) the many-rollout truth set
-(:func:`gapl.advice.generate_truth`), score every effect source on it (the simulator with K = 1,
+(:func:`gapl.evaluation.advice.generate_truth`), score every effect source on it (the simulator with K = 1,
 always; the grounder checkpoint(s) in ``grounder``; the LLM in ``llm`` when ``llm_source``), and
 write ``<out>/report-<scenario>.json``, ``<figures>/<scenario>_reliability.png`` and the
 scenario's section of ``doc``. Config: ``recipes/config/advice_report.yaml``; metrics and
-definitions: :mod:`gapl.advice`, ``docs/advice.md``. Every input is checked before the first
+definitions: :mod:`gapl.evaluation.advice`, ``docs/advice.md``. Every input is checked before the first
 truth set is generated (a grounder of another scenario or N, K = 0, a bad LLM config, ...).
 """
 
@@ -30,10 +30,10 @@ TOP_KEYS = ("scenarios", "truth", "generate", "grounder", "llm_source", "llm", "
 
 
 def truth_config(cfg: dict, scenario: str):
-    """The :class:`gapl.advice.TruthConfig` of one scenario (``{scenario}`` / ``{field}`` replaced in paths)."""
+    """The :class:`gapl.evaluation.advice.TruthConfig` of one scenario (``{scenario}`` / ``{field}`` replaced in paths)."""
     from dataclasses import fields as dc_fields
 
-    from gapl.advice import TruthConfig
+    from gapl.evaluation.advice import TruthConfig
     from gapl.config import check_keys
 
     t = dict(cfg["truth"])
@@ -67,8 +67,8 @@ def grounders_for(cfg: dict, scenario: str) -> dict[str, str]:
 
 def validate(cfg: dict) -> None:
     """Fail before any long work, naming the field."""
-    from gapl import advice
-    from gapl.advice import check_grounder
+    from gapl.evaluation import advice
+    from gapl.evaluation.advice import check_grounder
     from gapl.config import ConfigError, check_choice, check_keys
     from gapl.envs import SCENARIOS
     from gapl.llm.evaluator import LLMConfig
@@ -85,7 +85,7 @@ def validate(cfg: dict) -> None:
     check_choice("llm_source", cfg["llm_source"], (True, False))
     check_choice("progress", cfg["progress"], (True, False))
     if not isinstance(cfg["truth"], dict):
-        raise ConfigError(f"truth={cfg['truth']!r} must be a mapping of gapl.advice.TruthConfig fields")
+        raise ConfigError(f"truth={cfg['truth']!r} must be a mapping of gapl.evaluation.advice.TruthConfig fields")
     LLMConfig(**cfg["llm"])
     psi_stats = cfg["psi_stats"]
     if not isinstance(psi_stats, str) or not psi_stats:
@@ -107,7 +107,7 @@ def machine() -> str:
 def run_scenario(cfg: dict, scenario: str, command: str) -> dict[str, Any]:
     import numpy as np
 
-    from gapl import advice
+    from gapl.evaluation import advice
     from gapl.io import atomic_write_json, package_versions
     from gapl.llm.evaluator import LLMConfig
 

@@ -1,16 +1,16 @@
 """Evaluate any planner: ``python recipes/evaluate.py planner=saycan scenario=merge episodes=10 seeds=[0,1,2]``.
 
-Config: ``recipes/config/evaluate.yaml``; planners: :mod:`gapl.planners` (``docs/baselines.md``);
-metrics: :mod:`gapl.metrics` (``docs/metrics.md``).
+Config: ``recipes/config/evaluate.yaml``; planners: :mod:`gapl.evaluation.planners` (``docs/baselines.md``);
+metrics: :mod:`gapl.evaluation.metrics` (``docs/metrics.md``).
 
 Every (seed, episode) pair has a fixed env seed and planner seed, so a run is reproducible whatever
 the number of workers. Episodes are spread over ``workers`` processes (each builds its own env and
 planner); a planner with memory across episodes (Reflexion) runs each seed's episodes in order in
 one process. Actions are deterministic (trained policies: argmax). Writes, atomically:
 
-* ``<out>/episodes.jsonl``: one :class:`gapl.metrics.EpisodeRecord` per line, sorted by (seed,
+* ``<out>/episodes.jsonl``: one :class:`gapl.evaluation.metrics.EpisodeRecord` per line, sorted by (seed,
   episode), rewritten as results arrive;
-* ``<out>/summary.json``: means and stds (:func:`gapl.metrics.summarize`), the planner's
+* ``<out>/summary.json``: means and stds (:func:`gapl.evaluation.metrics.summarize`), the planner's
   provenance (LLM backend, checkpoints) and the config;
 
 and prints a table.
@@ -55,7 +55,7 @@ def validate(cfg: dict) -> None:
     from gapl.config import ConfigError, check_choice, check_int, check_keys
     from gapl.envs import SCENARIOS, scenario_config
     from gapl.llm.evaluator import LLMConfig
-    from gapl.planners import NEEDS_CHECKPOINT, NEEDS_GROUNDER, PLANNERS, PlannerOptions
+    from gapl.evaluation.planners import NEEDS_CHECKPOINT, NEEDS_GROUNDER, PLANNERS, PlannerOptions
     from gapl.runs import EVAL_FIX, load_run_checkpoint
 
     check_keys("config", cfg, TOP_KEYS)
@@ -119,7 +119,7 @@ def build(cfg: dict, seed: int):
     """The env and planner of one seed (cached per process: one per checkpoint)."""
     from gapl.envs import make_gym_env
     from gapl.llm.evaluator import LLMConfig
-    from gapl.planners import PlannerOptions, make_planner
+    from gapl.evaluation.planners import PlannerOptions, make_planner
 
     ckpt = checkpoint_for(cfg, seed)
     key = ckpt or ""
@@ -138,8 +138,8 @@ def build(cfg: dict, seed: int):
 
 
 def scorer_for(cfg: dict, seed: int):
-    """The :class:`gapl.shaped_return.ShapedReturnScorer` of ``shaped_from`` for ``seed`` (one per process), or None."""
-    from gapl.shaped_return import ShapedReturnScorer
+    """The :class:`gapl.evaluation.shaped_return.ShapedReturnScorer` of ``shaped_from`` for ``seed`` (one per process), or None."""
+    from gapl.evaluation.shaped_return import ShapedReturnScorer
 
     path = checkpoint_for(cfg, seed, "shaped_from")
     if path is None:
@@ -156,7 +156,7 @@ def scorer_for(cfg: dict, seed: int):
 
 
 def run_episode(cfg: dict, env, planner, seed: int, episode: int):
-    from gapl.metrics import EpisodeTracker, goal_reached, route_reference
+    from gapl.evaluation.metrics import EpisodeTracker, goal_reached, route_reference
 
     env_seed, planner_seed = episode_seeds(seed, episode)
     obs, info = env.reset(seed=env_seed)
@@ -243,7 +243,7 @@ SUMMARY_ROWS = (("collision rate", "crashed"), ("success rate", "success"), ("pr
 def format_table(summary: dict) -> str:
     """The summary as text: mean ± std and the 95 % interval (Wilson for the rates, t otherwise) per metric,
     then the pooled action histogram."""
-    from gapl.metrics import format_histogram
+    from gapl.evaluation.metrics import format_histogram
 
     def cell(v):
         if v.get("mean") is None:
@@ -276,11 +276,11 @@ def run(cfg: dict) -> dict:
     from tqdm.auto import tqdm
 
     from gapl.io import atomic_write_json, package_versions
-    from gapl.metrics import summarize
-    from gapl.planners import PLANNER_CLASSES, PLANNERS
+    from gapl.evaluation.metrics import summarize
+    from gapl.evaluation.planners import PLANNER_CLASSES, PLANNERS
 
     validate(cfg)
-    from gapl.planners import PLANNER_CATEGORIES
+    from gapl.evaluation.planners import PLANNER_CATEGORIES
 
     if PLANNER_CATEGORIES[cfg["planner"]] != "classical":  # may ask the LLM: a hosted one gets one request first
         from gapl.llm.evaluator import LLMConfig, check_provider

@@ -1,7 +1,7 @@
 """GAPL end to end: ``python recipes/gapl_ppo.py scenario=merge`` (config: recipes/config/gapl_ppo.yaml).
 
 Stages, each reusing an existing artifact whose config matches:
-1. warm-up data (gapl.warmup), 2. grounder (gapl.grounder_train), 3. joint training: clipped PPO
+1. warm-up data (gapl.effects.warmup), 2. grounder (gapl.grounder.train), 3. joint training: clipped PPO
 (TorchRL ``ClipPPOLoss`` + ``GAE``) on the shaped reward with the distiller loss in the same
 optimizer step, L = lambda_PPO L_PPO + lambda_Dis L_Dis, 4. an evaluation summary.
 Checkpoints every ``checkpoint_every`` batches; ``resume=true`` continues after a kill.
@@ -27,7 +27,7 @@ warnings.filterwarnings("ignore", category=FutureWarning)
 
 
 def stage_warmup(cfg: dict):
-    from gapl.warmup import WarmupConfig, generate_warmup, load_warmup
+    from gapl.effects.warmup import WarmupConfig, generate_warmup, load_warmup
 
     w = cfg["warmup"]
     wcfg = WarmupConfig(scenario=cfg["scenario"], samples=w["samples"], horizon=w["horizon"],
@@ -39,8 +39,8 @@ def stage_warmup(cfg: dict):
 
 def stage_grounder(cfg: dict, data, meta) -> Path:
     from gapl.envs import FEATURES
-    from gapl.grounder import GrounderConfig
-    from gapl.grounder_train import (
+    from gapl.grounder.model import GrounderConfig
+    from gapl.grounder.train import (
         GrounderFileError, TrainConfig, effect_metrics, load_grounder, plot_training_curves, predict, save_grounder,
         split_by_episode, train_grounder,
     )
@@ -137,8 +137,8 @@ def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dic
     import torch
 
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from gapl.pipeline import CollectorConfig, TrainingCollection
-    from gapl.utility import Distiller, RunningNorm
+    from gapl.decision.pipeline import CollectorConfig, TrainingCollection
+    from gapl.decision.utility import Distiller, RunningNorm
 
     p = cfg["ppo"]
     torch.manual_seed(cfg["seed"])
@@ -148,11 +148,11 @@ def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dic
     evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"]), budget=budget) if uses_llm else None
     done_batches = resume_state["batch"] if resume_state else 0
     # a resumed run goes on with new episodes (env seed offset by the batches done), not a replay of the first ones
-    # collection: collector.kind (gapl.pipeline.TrainingCollection; both kinds on-policy alike)
+    # collection: collector.kind (gapl.decision.pipeline.TrainingCollection; both kinds on-policy alike)
     collection = TrainingCollection(cfg, ckpt, distiller, reward_norm, evaluator, collector=CollectorConfig(
         **cfg["collector"]), seed=cfg["seed"] + 1_000_003 * done_batches)
     evaluate_curve = None
-    if cfg["eval"]["every_frames"]:  # learning-curve points (eval.every_frames; gapl.curves)
+    if cfg["eval"]["every_frames"]:  # learning-curve points (eval.every_frames; gapl.experiments.curves)
         def evaluate_curve(actor, batch, frames):
             return curve_point(cfg, ckpt, actor, distiller, reward_norm, batch, frames, budget=budget)
     try:
@@ -203,9 +203,9 @@ def _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_t
     from torchrl.objectives.value import GAE
     from tqdm.auto import tqdm
 
-    from gapl.policy import make_actor_critic
+    from gapl.decision.policy import make_actor_critic
     from gapl.transforms import GRO_EFFECTS_KEY, LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY
-    from gapl.utility import distiller_loss
+    from gapl.decision.utility import distiller_loss
 
     p, d = cfg["ppo"], cfg["decision"]
     uses_llm = evaluator is not None
@@ -249,7 +249,7 @@ def _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_t
     if (out / "logs").is_dir():
         truncate_csv_logs(out / "logs", frames_done)
     if evaluate_curve is not None:  # curve.csv = the checkpoint's curve; the initial policy is point 0
-        from gapl.curves import curve_csv_bytes, curve_due
+        from gapl.experiments.curves import curve_csv_bytes, curve_due
 
         if frames_done == 0:
             curve = [evaluate_curve(actor, 0, 0)]
@@ -362,8 +362,8 @@ def _batch_metrics(row: dict, evaluator) -> dict:
 
 
 def _driving(episodes: list[dict]) -> dict:
-    """:func:`gapl.metrics.driving_summary` of :func:`stage_eval`'s episodes."""
-    from gapl.metrics import driving_summary
+    """:func:`gapl.evaluation.metrics.driving_summary` of :func:`stage_eval`'s episodes."""
+    from gapl.evaluation.metrics import driving_summary
 
     return driving_summary(episodes)
 
@@ -378,8 +378,8 @@ def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm, budget=None):
 
 
 def curve_point(cfg: dict, ckpt, actor, distiller, reward_norm, batch: int, frames: int, budget=None) -> dict:
-    """One learning-curve row (:func:`gapl.curves.curve_row`): the current deterministic policy on the
-    ``eval.curve_episodes`` fixed episodes (env seeds :func:`gapl.curves.curve_env_seeds`, disjoint from
+    """One learning-curve row (:func:`gapl.experiments.curves.curve_row`): the current deterministic policy on the
+    ``eval.curve_episodes`` fixed episodes (env seeds :func:`gapl.experiments.curves.curve_env_seeds`, disjoint from
     training's), by the final evaluation's code. Training's random streams (torch, numpy, ``random``)
     are restored afterwards, so a run trains the same policy with or without curve points."""
     import random
@@ -387,7 +387,7 @@ def curve_point(cfg: dict, ckpt, actor, distiller, reward_norm, batch: int, fram
     import numpy as np
     import torch
 
-    from gapl.curves import curve_env_seeds, curve_row
+    from gapl.experiments.curves import curve_env_seeds, curve_row
 
     np_state, py_state = np.random.get_state(), random.getstate()
     try:
@@ -409,8 +409,8 @@ def evaluate_policy(cfg: dict, ckpt, actor, distiller, reward_norm, *, episodes:
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from gapl.metrics import driving_metrics, goal_reached, route_reference
-    from gapl.pipeline import make_gapl_env_from_config
+    from gapl.evaluation.metrics import driving_metrics, goal_reached, route_reference
+    from gapl.decision.pipeline import make_gapl_env_from_config
 
     uses_llm = cfg["preset"] in ("gapl", "wo_sim")
     evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"]), budget=budget) if uses_llm else None
@@ -432,7 +432,7 @@ def evaluate_policy(cfg: dict, ckpt, actor, distiller, reward_norm, *, episodes:
                 "return_shaped": float(last["episode_reward"].item()),
                 "return_env": float(last["gapl", "episode_env_reward"].item()) if ("gapl", "episode_env_reward")
                 in last.keys(True) else float(last["episode_reward"].item()),
-                # success, progress, speed, actions (gapl.metrics.driving_metrics; docs/metrics.md)
+                # success, progress, speed, actions (gapl.evaluation.metrics.driving_metrics; docs/metrics.md)
                 **driving_metrics(cfg["scenario"], reference, trajectory.double().numpy(),
                                   td["action"].reshape(-1).tolist(), crashed=crashed,
                                   truncated=bool(last["truncated"].item()),
@@ -457,12 +457,12 @@ def validate(cfg: dict):
 
     Each error names the field and the allowed values (``gapl.config.ConfigError``)."""
     from gapl.config import ConfigError, check_choice, check_float, check_int
-    from gapl.grounder_train import TrainConfig
+    from gapl.grounder.train import TrainConfig
     from gapl.llm.evaluator import LLMConfig
-    from gapl.pipeline import PRESETS, preset_weights
+    from gapl.decision.pipeline import PRESETS, preset_weights
     from gapl.transforms import DistillerTransform
-    from gapl.utility import UTILITY_BASELINES
-    from gapl.warmup import WarmupConfig
+    from gapl.decision.utility import UTILITY_BASELINES
+    from gapl.effects.warmup import WarmupConfig
 
     check_choice("preset", cfg["preset"], PRESETS)
     check_choice("resume", cfg["resume"], (True, False))
@@ -500,7 +500,7 @@ def validate(cfg: dict):
     if p["d_model"] % 4:
         raise ConfigError(f"ppo.d_model={p['d_model']} must be a multiple of 4 (the attention heads)")
     check_int("eval.episodes", cfg["eval"]["episodes"], min_value=0)  # 0: no evaluation stage
-    from gapl.curves import check_curve_settings
+    from gapl.experiments.curves import check_curve_settings
 
     check_curve_settings(cfg["eval"]["every_frames"], cfg["eval"]["curve_episodes"], p["frames_per_batch"])
     _validate_collector(cfg)
@@ -518,9 +518,9 @@ def validate(cfg: dict):
 
 
 def _validate_collector(cfg: dict) -> None:
-    """``collector:`` (gapl.pipeline.CollectorConfig), also against the LLM budget caps."""
+    """``collector:`` (gapl.decision.pipeline.CollectorConfig), also against the LLM budget caps."""
     from gapl.config import ConfigError, check_keys
-    from gapl.pipeline import CollectorConfig
+    from gapl.decision.pipeline import CollectorConfig
 
     check_keys("collector", cfg["collector"], ("kind", "workers"))
     col = CollectorConfig(**cfg["collector"])
@@ -635,7 +635,7 @@ def _run_locked(cfg: dict, llm_cfg, out: Path, resume_state: dict | None) -> dic
         "frames": history[-1]["frames"] if history else 0,
         "eval_episodes": n,
         "collision_rate": sum(e["crashed"] for e in episodes) / n if n else None,
-        # success rate, progress, speed, action histogram (gapl.metrics.driving_summary; docs/metrics.md)
+        # success rate, progress, speed, action histogram (gapl.evaluation.metrics.driving_summary; docs/metrics.md)
         "success_rate": _driving(episodes)["success_rate"] if n else None,
         "eval_driving": _driving(episodes) if n else None,
         "eval_return_env": sum(e["return_env"] for e in episodes) / n if n else None,

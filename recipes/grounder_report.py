@@ -42,12 +42,12 @@ def run(cfg: dict, command: str) -> dict:
     import torch
 
     from gapl.envs import FEATURES
-    from gapl.grounder import GrounderConfig, build_grounder
-    from gapl.grounder_train import (
+    from gapl.grounder.model import GrounderConfig, build_grounder
+    from gapl.grounder.train import (
         TrainConfig, effect_metrics, plot_training_curves, predict, save_grounder, split_by_episode, train_grounder,
     )
     from gapl.io import atomic_write_json
-    from gapl.warmup import load_warmup
+    from gapl.effects.warmup import load_warmup
 
     data, meta = load_warmup(cfg["data"])
     test, test_meta = load_warmup(cfg["test_data"])

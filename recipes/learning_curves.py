@@ -1,6 +1,6 @@
 """Learning curves of GAPL, plain PPO, w/o LLM and w/o SIM: ``python recipes/learning_curves.py scenarios=[merge]``.
 
-Config: ``recipes/config/learning_curves.yaml``; library: :mod:`gapl.curves`; docs: ``docs/learning_curves.md``.
+Config: ``recipes/config/learning_curves.yaml``; library: :mod:`gapl.experiments.curves`; docs: ``docs/learning_curves.md``.
 Runs ``recipes/gapl_ppo.py`` (one run per scenario, variant and seed, ``resume=true``, a curve point every
 ``every_frames`` frames) and ``recipes/evaluate.py`` (the baselines, on the same evaluation episodes) as
 subprocesses, ``workers`` at a time; finished runs are skipped, so the plan spreads over several
@@ -18,7 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 
 
 def run(raw: dict) -> dict:
-    from gapl.curves import estimate, job_done, make_plan, run_plan, validate, write_outputs
+    from gapl.experiments.curves import estimate, job_done, make_plan, run_plan, validate, write_outputs
 
     cfg = validate(raw)
     jobs = make_plan(cfg)

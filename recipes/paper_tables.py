@@ -40,7 +40,7 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from gapl.pipeline import LEGACY_ENV_REWARD_NORM
+from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 warnings.filterwarnings("ignore", category=FutureWarning)
@@ -55,7 +55,7 @@ BUDGET_KEYS = ("seeds", "sensitivity_seeds", "frames", "frames_per_batch", "num_
                "vehicles_count", "grounder", "train_overrides", "table1", "table2", "table3", "fig3", "appf", "table4")
 ESTIMATE_KEYS = ("train_frames_per_s", "warmup_samples_per_s", "env_steps_per_s", "episode_steps", "cell_start_s",
                  "grounder_s", "parallel_speedup", "score_steps_per_s")
-# table metric -> (label, field of gapl.metrics.EpisodeRecord, scale, lower is better; None: neither)
+# table metric -> (label, field of gapl.evaluation.metrics.EpisodeRecord, scale, lower is better; None: neither)
 METRICS = {"cr": ("CR [%]", "crashed", 100.0, True), "success": ("Success [%]", "success", 100.0, False),
            "progress": ("Progress [m]", "progress", 1.0, False), "speed": ("Speed [m/s]", "mean_speed", 1.0, False),
            "entropy": ("Action entropy [bits] (modal action)", "action_entropy", 1.0, None),
@@ -63,7 +63,7 @@ METRICS = {"cr": ("CR [%]", "crashed", 100.0, True), "success": ("Success [%]", 
            "reward": ("Reward (env return)", "env_return", 1.0, False)}
 DRIVING = {"success", "progress", "mean_speed", "action_entropy"}
 """Fields that evaluation cells made before they existed lack: recomputed from their episodes.jsonl
-where the records allow (:func:`gapl.metrics.recompute_driving`), else n/a."""
+where the records allow (:func:`gapl.evaluation.metrics.recompute_driving`), else n/a."""
 SHAPED_METRIC = {"shaped": ("Shaped return (GAPL run's reward)", "shaped_return", 1.0, False)}
 """Table 1 only: each episode's return under the same-seed GAPL run's shaped reward (score cells)."""
 ALL_METRICS = {**METRICS, **SHAPED_METRIC}
@@ -130,8 +130,8 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
     """Check every field of this recipe's config before any work; returns the selected budget."""
     from gapl.config import ConfigError, check_choice, check_float, check_int, check_keys
     from gapl.envs import SCENARIOS
-    from gapl.pipeline import PRESETS
-    from gapl.planners import PLANNERS
+    from gapl.decision.pipeline import PRESETS
+    from gapl.evaluation.planners import PLANNERS
 
     check_keys("config", cfg, TOP_KEYS)
     check_choice("budget", cfg["budget"], BUDGETS)
@@ -372,7 +372,7 @@ class PlanBuilder:
         return self._add(cell)
 
     def evaluation(self, scenario: str, planner: str, seed: int, train: Cell | None = None) -> Cell:
-        from gapl.planners import NEEDS_GROUNDER
+        from gapl.evaluation.planners import NEEDS_GROUNDER
 
         b = self.b
         if train is not None:
@@ -669,9 +669,9 @@ _RECOMPUTED: dict[str, dict[str, Any]] = {}
 
 def recomputed_driving(cell: Cell) -> dict[str, Any]:
     """Per-seed means of the driving fields (:data:`DRIVING`) and the pooled action histogram of an
-    evaluation cell, from its ``episodes.jsonl`` (:func:`gapl.metrics.recompute_driving`: exact where the
+    evaluation cell, from its ``episodes.jsonl`` (:func:`gapl.evaluation.metrics.recompute_driving`: exact where the
     records allow, None where not); ``{}`` without the file. Cached per cell directory."""
-    from gapl.metrics import action_histogram, mean_std, recompute_driving
+    from gapl.evaluation.metrics import action_histogram, mean_std, recompute_driving
 
     key = str(cell.dir)
     if key not in _RECOMPUTED:
@@ -725,10 +725,10 @@ def pooled_actions(cells: dict[str, Cell], entry: dict[str, Any]) -> dict[str, A
 
 
 def entry_stats(cells: dict[str, Cell], entry: dict[str, Any], metrics: dict | None = None) -> dict[str, Any]:
-    """An :func:`gapl.tables.aggregate` over seeds per metric; ``entropy`` also holds the pooled action
+    """An :func:`gapl.experiments.tables.aggregate` over seeds per metric; ``entropy`` also holds the pooled action
     histogram (``actions``) and its ``modal`` action with that action's share."""
-    from gapl.metrics import modal_action
-    from gapl.tables import aggregate
+    from gapl.evaluation.metrics import modal_action
+    from gapl.experiments.tables import aggregate
 
     stats = {m: aggregate(per_seed_values(cells, entry, spec[1])) for m, spec in (metrics or METRICS).items()}
     if "entropy" in stats:
@@ -740,7 +740,7 @@ def entry_stats(cells: dict[str, Cell], entry: dict[str, Any], metrics: dict | N
 
 
 def _cell_text(stat, metric, best=False) -> str:
-    from gapl.tables import fmt_mean_std
+    from gapl.experiments.tables import fmt_mean_std
 
     text = fmt_mean_std(stat, scale=ALL_METRICS[metric][2])
     if metric == "entropy" and stat.get("modal"):
@@ -759,7 +759,7 @@ def _best_in_row(stats_by_col: dict[str, dict[str, Any]], metric: str) -> str | 
 
 
 def build_table1(cfg, cells, entries) -> tuple[str, dict[str, Any]]:
-    from gapl.tables import best_baseline, fmt_p, markdown_table, welch
+    from gapl.experiments.tables import best_baseline, fmt_p, markdown_table, welch
 
     labels = cfg["method_labels"]
     methods = list(dict.fromkeys(e["method"] for e in entries))
@@ -783,7 +783,7 @@ def build_table1(cfg, cells, entries) -> tuple[str, dict[str, Any]]:
 
 
 def build_table2(cfg, cells, entries):
-    from gapl.tables import markdown_table
+    from gapl.experiments.tables import markdown_table
 
     presets = list(dict.fromkeys(e["preset"] for e in entries))
     header = ["Scenario", "Metric", *[PRESET_LABELS[p] for p in presets]]
@@ -799,7 +799,7 @@ def build_table2(cfg, cells, entries):
 
 
 def build_table3(cfg, cells, entries):
-    from gapl.tables import PAPER, fmt_mean_std, markdown_table
+    from gapl.experiments.tables import PAPER, fmt_mean_std, markdown_table
 
     header = ["Warm-up samples", "paper's size", "what", *[METRICS[m][0] for m in METRICS],
               "paper ADE", "paper FDE", "paper Reward"]
@@ -816,7 +816,7 @@ def build_table3(cfg, cells, entries):
 
 
 def build_fig3(cfg, cells, entries):
-    from gapl.tables import fmt_mean_std, markdown_table
+    from gapl.experiments.tables import fmt_mean_std, markdown_table
 
     header = ["Scenario", "L", *[METRICS[m][0] for m in METRICS]]
     rows, data = [], {}
@@ -829,7 +829,7 @@ def build_fig3(cfg, cells, entries):
 
 def final_training_returns(cells, entry) -> dict[str, Any]:
     """Per seed: the env and shaped episode returns of the last training batch that ended episodes."""
-    from gapl.tables import aggregate
+    from gapl.experiments.tables import aggregate
 
     env, shaped = [], []
     for k in entry["trains"]:
@@ -842,7 +842,7 @@ def final_training_returns(cells, entry) -> dict[str, Any]:
 
 
 def build_appf(cfg, cells, entries):
-    from gapl.tables import fmt_mean_std, markdown_table
+    from gapl.experiments.tables import fmt_mean_std, markdown_table
 
     header = ["Scenario", "scheme (w_llm, w_gro, w_env)", *[METRICS[m][0] for m in METRICS],
               "last training batch: env return", "shaped return"]
@@ -858,7 +858,7 @@ def build_appf(cfg, cells, entries):
 
 
 def build_table4(cfg, cells, entries):
-    from gapl.tables import PAPER, aggregate, fmt_mean_std, markdown_table
+    from gapl.experiments.tables import PAPER, aggregate, fmt_mean_std, markdown_table
 
     labels = cfg["method_labels"]
     header = ["Scenario", "Method", "decision time [ms/step]", "LLM prompts/step", "litellm calls/step (cache misses)",
@@ -894,7 +894,7 @@ TITLES = {"table1": "Table 1: comparison with baselines", "table2": "Table 2: ab
 
 def paper_comparison(table1: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     """Generated agree/disagree lines against the paper's Table 1, with a templated "why" to extend."""
-    from gapl.tables import PAPER, confidence_interval, markdown_table
+    from gapl.experiments.tables import PAPER, confidence_interval, markdown_table
 
     rows, data = [], {}
     for scenario, d in table1.items():
@@ -1147,7 +1147,7 @@ def machine() -> str:
 
 
 def budget_table(cfg: dict[str, Any]) -> str:
-    from gapl.tables import markdown_table
+    from gapl.experiments.tables import markdown_table
 
     b, p = cfg["budgets"][cfg["budget"]], cfg["budgets"]["paper"]
     rows = [["seeds (Tables 1, 2, 4)", len(b["seeds"]), len(p["seeds"])],
@@ -1278,7 +1278,7 @@ def write_report(cfg, cells, tables, selected, run_info, out: Path) -> dict[str,
 
 
 def _paper_machine() -> str:
-    from gapl.tables import PAPER
+    from gapl.experiments.tables import PAPER
 
     return PAPER["table4_machine"]
 

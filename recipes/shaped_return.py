@@ -1,12 +1,12 @@
 """Shaped return of recorded episodes: ``python recipes/shaped_return.py episodes=<episodes.jsonl> checkpoint=<ckpt>``.
 
 The paper's "Reward" column is GAPL's shaped reward summed over an episode, for every method. It
-is defined relative to one GAPL training run (:mod:`gapl.shaped_return`): each episode of an
+is defined relative to one GAPL training run (:mod:`gapl.evaluation.shaped_return`): each episode of an
 ``episodes.jsonl`` (any planner, ``recipes/evaluate.py``) is replayed from its env seed with its
 recorded actions through that run's LLM / grounder / distiller / shaped-reward transforms, frozen,
 and its shaped rewards are summed. A replay that does not reproduce the recorded trajectory is an
 error. Writes, atomically, ``<out>/episodes.jsonl`` (the records with ``shaped_return`` filled in)
-and ``<out>/summary.json`` (:func:`gapl.metrics.summarize` + the scorer's provenance).
+and ``<out>/summary.json`` (:func:`gapl.evaluation.metrics.summarize` + the scorer's provenance).
 
 ``recipes/evaluate.py shaped_from=<ckpt>`` does the same while evaluating.
 """
@@ -61,8 +61,8 @@ def run(cfg: dict[str, Any]) -> dict[str, Any]:
     from tqdm.auto import tqdm
 
     from gapl.io import atomic_write_bytes, atomic_write_json, package_versions
-    from gapl.metrics import summarize
-    from gapl.shaped_return import ShapedReturnScorer
+    from gapl.evaluation.metrics import summarize
+    from gapl.evaluation.shaped_return import ShapedReturnScorer
 
     validate(cfg)
     records = load_records(cfg["episodes"])
@@ -100,7 +100,7 @@ def run(cfg: dict[str, Any]) -> dict[str, Any]:
 @hydra.main(version_base=None, config_path="config", config_name="shaped_return")
 def main(cfg: DictConfig) -> None:
     from gapl.config import ConfigError
-    from gapl.shaped_return import ReplayMismatch
+    from gapl.evaluation.shaped_return import ReplayMismatch
 
     values = OmegaConf.to_container(cfg, resolve=True)
     try:

@@ -10,7 +10,7 @@ a kill, rerun with ``resume=true`` to continue from the last finished epoch (the
 same model an uninterrupted run gives). A ``train_state.pt`` that cannot be read (truncated,
 overwritten) is reported and the training starts over; ``grounder.pt`` is always written anew from
 the training result, so a damaged one is replaced. The config is validated before any data is
-read, the warm-up data is checked against its checksums (``gapl.warmup.load_warmup``), and ``out``
+read, the warm-up data is checked against its checksums (``gapl.effects.warmup.load_warmup``), and ``out``
 is locked while the run writes there (a second run on it stops with an error naming the holder).
 """
 
@@ -36,8 +36,8 @@ def validate(cfg: dict):
     naming the field and the allowed values."""
     from gapl.config import ConfigError, check_choice, check_int, check_keys
     from gapl.envs import SCENARIOS
-    from gapl.grounder import GrounderConfig
-    from gapl.grounder_train import TrainConfig
+    from gapl.grounder.model import GrounderConfig
+    from gapl.grounder.train import TrainConfig
 
     check_keys("grounder config", cfg, TOP_LEVEL_KEYS)
     check_choice("scenario", cfg.get("scenario"), SCENARIOS)
@@ -72,7 +72,7 @@ def run(cfg: dict) -> dict:
     tcfg, model_kwargs = validate(cfg)  # before any data is read
 
     from gapl.locks import DirLock
-    from gapl.warmup import load_warmup
+    from gapl.effects.warmup import load_warmup
 
     data, meta = load_warmup(cfg["data"])  # verified against its checksums; a finished dataset needs no lock
     if meta["config"]["scenario"] != cfg["scenario"]:
@@ -83,8 +83,8 @@ def run(cfg: dict) -> dict:
 
 def _train_and_save(cfg: dict, tcfg, model_kwargs: dict, data, meta) -> dict:
     from gapl.envs import FEATURES
-    from gapl.grounder import GrounderConfig
-    from gapl.grounder_train import effect_metrics, plot_training_curves, predict, save_grounder, split_by_episode, \
+    from gapl.grounder.model import GrounderConfig
+    from gapl.grounder.train import effect_metrics, plot_training_curves, predict, save_grounder, split_by_episode, \
         train_grounder
     from gapl.io import atomic_write_json
 

@@ -1,7 +1,7 @@
 """Generate the grounder's warm-up dataset: ``python recipes/warmup.py scenario=merge samples=2000``.
 
 A uniform random policy visits states; each state gets o^SIM for all 5 actions from stochastic
-simulator rollouts (see ``gapl/warmup.py``). Runs on ``workers`` processes, shows a tqdm bar with
+simulator rollouts (see ``gapl/effects/warmup.py``). Runs on ``workers`` processes, shows a tqdm bar with
 samples/s and ETA, checkpoints every finished episode, and resumes after a kill: rerun the same
 command. A damaged dataset (``meta.json`` or a file under ``data/``, found by its checksum) is
 rebuilt from the chunks, a damaged chunk is generated again; Ctrl-C (exit 130) and SIGTERM (exit
@@ -24,7 +24,7 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 @hydra.main(version_base=None, config_path="config", config_name="warmup")
 def main(cfg: DictConfig) -> None:
     from gapl.config import ConfigError, check_choice, check_keys
-    from gapl.warmup import WarmupConfig, generate_warmup, load_warmup
+    from gapl.effects.warmup import WarmupConfig, generate_warmup, load_warmup
 
     values = OmegaConf.to_container(cfg, resolve=True)
     progress = values.pop("progress", True)

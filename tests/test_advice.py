@@ -1,4 +1,4 @@
-"""gapl.advice and recipes/advice_report.py: known-answer metrics, deterministic and resumable truth
+"""gapl.evaluation.advice and recipes/advice_report.py: known-answer metrics, deterministic and resumable truth
 sets, bad inputs named before any long work, the LLM path through an OpenAI-compatible server, the
 greedy planner."""
 
@@ -16,7 +16,7 @@ import torch
 import yaml
 
 from fake_openai import FakeOpenAI
-from gapl import advice
+from gapl.evaluation import advice
 from gapl.actions import ACTION_INDEX, N_ACTIONS
 from gapl.config import ConfigError
 from gapl.envs import FEATURES
@@ -95,7 +95,7 @@ def test_calibration_known_answers():
 
 KILL_SCRIPT = """
 import json, sys, time
-import gapl.advice as A
+import gapl.evaluation.advice as A
 orig = A.run_episode
 def slow(*args):
     out = orig(*args)
@@ -190,8 +190,8 @@ def recipe_cfg(**over):
 
 
 def save_tiny_grounder(path, scenario, n=5):
-    from gapl.grounder import GrounderConfig, build_grounder
-    from gapl.grounder_train import save_grounder
+    from gapl.grounder.model import GrounderConfig, build_grounder
+    from gapl.grounder.train import save_grounder
 
     torch.manual_seed(0)
     save_grounder(path, build_grounder(GrounderConfig(n_vehicles=n, d_model=16, n_heads=2)),
@@ -280,7 +280,7 @@ class _FixedGrounder:
 
 
 def test_greedy_planner_picks_the_argmax_psi_of_a_fixed_table():
-    from gapl.planners import GreedyPlanner, PlannerOptions
+    from gapl.evaluation.planners import GreedyPlanner, PlannerOptions
 
     eff = table([[0, 2, 1, 5, -1]])[0]
     eff[3, 1] = 0.5  # FASTER has the best reward but psi 5 - 10 = -5
@@ -296,7 +296,7 @@ def test_greedy_planner_picks_the_argmax_psi_of_a_fixed_table():
 def test_greedy_and_rollout_top5_planners_on_a_live_env(tmp_path, source):
     from gapl.envs import make_gym_env
     from gapl.llm.evaluator import LLMConfig
-    from gapl.planners import PlannerOptions, make_planner
+    from gapl.evaluation.planners import PlannerOptions, make_planner
 
     g = save_tiny_grounder(tmp_path / "g.pt", "highway", n=5)
     env = make_gym_env("highway", vehicles_count=5)

@@ -1,4 +1,4 @@
-"""collector.kind=multi_sync (gapl.pipeline.TrainingCollection): the same batches, rewards and counters as
+"""collector.kind=multi_sync (gapl.decision.pipeline.TrainingCollection): the same batches, rewards and counters as
 the in-process stack, the current policy in every batch, checkpoints and resume; batched cache writes."""
 
 import json
@@ -17,8 +17,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _grounder(tmp_path):
     from gapl.envs import FEATURES
-    from gapl.grounder import GrounderConfig, build_grounder
-    from gapl.grounder_train import save_grounder
+    from gapl.grounder.model import GrounderConfig, build_grounder
+    from gapl.grounder.train import save_grounder
 
     ckpt = tmp_path / "g.pt"
     torch.manual_seed(0)
@@ -49,10 +49,10 @@ def _cycle_policy():
 def test_reward_stages_in_main_process_equal_the_in_env_stack(tmp_path):
     """multi_sync's split (env side in workers, distiller + shaped reward after collection) gives the
     single stack's rewards bit for bit, across episode ends, and the same Nor(r_env) statistics."""
-    from gapl.grounder_train import load_grounder
-    from gapl.pipeline import RewardStages, make_gapl_env_from_config
+    from gapl.grounder.train import load_grounder
+    from gapl.decision.pipeline import RewardStages, make_gapl_env_from_config
     from gapl.transforms import ENV_REWARD_KEY, U_GRO_KEY, U_LLM_KEY
-    from gapl.utility import Distiller, RunningNorm
+    from gapl.decision.utility import Distiller, RunningNorm
 
     ckpt = _grounder(tmp_path)
     g, _ = load_grounder(ckpt)
@@ -86,13 +86,13 @@ def test_reward_stages_in_main_process_equal_the_in_env_stack(tmp_path):
 def test_multi_sync_batches_come_from_the_current_policy(tmp_path):
     """Frames per batch as asked, [num_envs, T] batches, and the weights of the update before each batch."""
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from gapl.pipeline import CollectorConfig, TrainingCollection
-    from gapl.policy import make_actor_critic
-    from gapl.utility import Distiller, RunningNorm
+    from gapl.decision.pipeline import CollectorConfig, TrainingCollection
+    from gapl.decision.policy import make_actor_critic
+    from gapl.decision.utility import Distiller, RunningNorm
 
     ckpt = _grounder(tmp_path)
     cfg = _cfg(kind="multi_sync", workers=2)
-    from gapl.grounder_train import load_grounder
+    from gapl.grounder.train import load_grounder
 
     g, _ = load_grounder(ckpt)
     ev = LLMEffectEvaluator(LLMConfig(cache_path=None))
@@ -126,7 +126,7 @@ def test_multi_sync_batches_come_from_the_current_policy(tmp_path):
 def test_batched_cache_writes_keep_lookups_and_counters_exact(tmp_path):
     from gapl.llm.cache import ResponseCache
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from gapl.pipeline import make_gapl_env
+    from gapl.decision.pipeline import make_gapl_env
 
     cache = ResponseCache(tmp_path / "c.sqlite")
     with cache.batched():
@@ -165,7 +165,7 @@ def _tiny(tmp_path, *extra):
 
 
 def test_multi_sync_run_counts_frames_and_llm_states_and_writes_a_loadable_checkpoint(tmp_path):
-    from gapl.policy import make_actor_critic
+    from gapl.decision.policy import make_actor_critic
 
     res = subprocess.run(_tiny(tmp_path, "ppo.total_frames=64", "checkpoint_every=1"), cwd=ROOT, capture_output=True,
                          text=True, timeout=900)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from gapl.effects import aggregate_effects, step_effects
+from gapl.effects.functions import aggregate_effects, step_effects
 
 
 def test_step_effects_known_answer():

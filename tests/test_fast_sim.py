@@ -9,7 +9,7 @@ import pytest
 
 from gapl.config import ConfigError
 from gapl.envs import fast_sim, make_gym_env
-from gapl.rollouts import RolloutConfig, clone_env, simulate_effects
+from gapl.effects.rollouts import RolloutConfig, clone_env, simulate_effects
 
 SCENARIOS = ("highway", "merge", "roundabout", "intersection")
 STEPS = {"highway": 200, "merge": 200, "roundabout": 150, "intersection": 100}  # a few CPU seconds each

@@ -9,9 +9,9 @@ import torch
 
 from gapl.actions import N_ACTIONS
 from gapl.config import ConfigError
-from gapl.grounder import GrounderConfig, build_grounder, grounder_loss, psi_standardized
-from gapl.grounder_train import TrainConfig, train_grounder
-from gapl.utility import psi
+from gapl.grounder.model import GrounderConfig, build_grounder, grounder_loss, psi_standardized
+from gapl.grounder.train import TrainConfig, train_grounder
+from gapl.decision.utility import psi
 
 
 def test_psi_standardized_equals_psi_of_the_denormalised_effects():
@@ -104,7 +104,7 @@ def test_ego_relative_changes_the_input_width_only():
 
 
 def test_common_seeds_share_the_perturbation_across_actions(monkeypatch):
-    import gapl.rollouts as ro
+    import gapl.effects.rollouts as ro
     from gapl.envs import make_gym_env
 
     seen = []
@@ -127,7 +127,7 @@ def test_common_seeds_give_identical_rollouts_for_identical_actions():
     """With shared seeds, two requests of the same action from one state are the same rollout; the
     effect of each action is still a real perturbed rollout (not the unperturbed one)."""
     from gapl.envs import make_gym_env
-    from gapl.rollouts import RolloutConfig, simulate_effects
+    from gapl.effects.rollouts import RolloutConfig, simulate_effects
 
     env = make_gym_env("highway", vehicles_count=5)
     env.reset(seed=3)
@@ -138,7 +138,7 @@ def test_common_seeds_give_identical_rollouts_for_identical_actions():
 
 
 def test_warmup_identity_keeps_the_paper_reading_and_names_the_options(tmp_path):
-    from gapl.warmup import WarmupConfig
+    from gapl.effects.warmup import WarmupConfig
 
     paper = WarmupConfig(out=str(tmp_path)).identity()
     assert "behaviour" not in paper and "common_seeds" not in paper
@@ -149,7 +149,7 @@ def test_warmup_identity_keeps_the_paper_reading_and_names_the_options(tmp_path)
 
 
 def test_mixed_behaviour_drives_odd_episodes_with_idm_mobil(tmp_path):
-    from gapl.warmup import WarmupConfig, chunk_path, run_episode
+    from gapl.effects.warmup import WarmupConfig, chunk_path, run_episode
 
     kw = dict(scenario="highway", horizon=1, vehicles_count=5, max_episode_steps=6, workers=1)
     rnd = WarmupConfig(out=str(tmp_path / "r"), **kw)

@@ -1,5 +1,5 @@
 """Learning curves: curve points inside the main job (``recipes/gapl_ppo.py eval.every_frames``), their
-resume after a real ``SIGKILL``, the aggregation of ``gapl.curves`` on hand-made curves, the evaluation
+resume after a real ``SIGKILL``, the aggregation of ``gapl.experiments.curves`` on hand-made curves, the evaluation
 seeds, bad input named before any work, and a tiny ``recipes/learning_curves.py`` plan end to end."""
 
 from __future__ import annotations
@@ -133,7 +133,7 @@ def test_main_job_rejects_bad_curve_settings_before_work(stages, tmp_path):
 
 
 def test_curve_episodes_are_evaluate_py_seed_10000_and_no_training_seed():
-    from gapl.curves import CURVE_SEED, curve_env_seeds, training_env_seeds
+    from gapl.experiments.curves import CURVE_SEED, curve_env_seeds, training_env_seeds
 
     spec = importlib.util.spec_from_file_location("recipe_evaluate_lc", ROOT / "recipes" / "evaluate.py")
     evaluate = importlib.util.module_from_spec(spec)
@@ -150,7 +150,7 @@ def test_curve_episodes_are_evaluate_py_seed_10000_and_no_training_seed():
 
 
 def write_curve(path: Path, points: list[tuple[int, float, float, float, float]]) -> None:
-    from gapl.curves import curve_csv_bytes
+    from gapl.experiments.curves import curve_csv_bytes
 
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(curve_csv_bytes([
@@ -159,7 +159,7 @@ def write_curve(path: Path, points: list[tuple[int, float, float, float, float]]
 
 
 def curves_cfg(tmp_path: Path, **extra):
-    from gapl.curves import validate
+    from gapl.experiments.curves import validate
     from omegaconf import OmegaConf
 
     raw = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "learning_curves.yaml"))
@@ -172,7 +172,7 @@ def curves_cfg(tmp_path: Path, **extra):
 
 
 def test_aggregation_of_hand_made_curves_gives_known_means_cis_and_auc(tmp_path):
-    from gapl.curves import auc, write_outputs
+    from gapl.experiments.curves import auc, write_outputs
 
     cfg = curves_cfg(tmp_path)
     runs = tmp_path / "runs" / "merge"

@@ -51,8 +51,8 @@ def test_csv_and_tensorboard_write_the_documented_names(tmp_path):
 
 
 def test_grounder_training_logs_its_documented_names(tmp_path):
-    from gapl.grounder import GrounderConfig
-    from gapl.grounder_train import TrainConfig, train_grounder
+    from gapl.grounder.model import GrounderConfig
+    from gapl.grounder.train import TrainConfig, train_grounder
 
     g = torch.Generator().manual_seed(0)
     obs, eff = torch.rand(12, 3, 9, generator=g), torch.rand(12, 5, 4, generator=g)

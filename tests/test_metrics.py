@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gapl.envs import SCENARIOS, make_gym_env, scenario_config
-from gapl.metrics import (
+from gapl.evaluation.metrics import (
     EpisodeTracker, ade, collision_rate, energy_comfort, fde, reference_speed, route_reference, summarize,
 )
 

@@ -9,11 +9,11 @@ import pytest
 
 from gapl.actions import ACTION_INDEX
 from gapl.envs import make_gym_env
-from gapl.metrics import (
+from gapl.evaluation.metrics import (
     EpisodeTracker, action_counts, action_entropy, action_histogram, driving_summary, episode_success,
     format_histogram, goal_reached, modal_action, recompute_driving, route_reference, summarize,
 )
-from gapl.tables import best_baseline, wilson_interval
+from gapl.experiments.tables import best_baseline, wilson_interval
 
 IDLE, FASTER, SLOWER, LEFT = (ACTION_INDEX[n] for n in ("IDLE", "FASTER", "SLOWER", "LANE_LEFT"))
 EMPTY_INTERSECTION = {"overrides": {"initial_vehicle_count": 0, "spawn_probability": 0.0}}

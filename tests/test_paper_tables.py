@@ -274,7 +274,7 @@ def test_report_on_fake_results_known_means_stds_and_p_values(tmp_path):
 
 
 def pt_fmt_p(p):
-    from gapl.tables import fmt_p
+    from gapl.experiments.tables import fmt_p
 
     return fmt_p(p)
 

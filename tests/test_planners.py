@@ -10,8 +10,8 @@ from gapl.actions import ACTION_INDEX, N_ACTIONS
 from gapl.config import ConfigError
 from gapl.envs import FEATURES, SCENARIOS, make_gym_env
 from gapl.llm.evaluator import LLMConfig
-from gapl.metrics import EpisodeTracker, route_reference
-from gapl.planners import PLANNERS, PlannerOptions, make_planner
+from gapl.evaluation.metrics import EpisodeTracker, route_reference
+from gapl.evaluation.planners import PLANNERS, PlannerOptions, make_planner
 
 N = 5
 OPTIONS = PlannerOptions(horizon=2, num_rollouts=1, top_k=3)
@@ -22,7 +22,7 @@ def save_policy_checkpoint(path, scenario, preset="wo_distiller", mask_actions=F
     from torchrl.data import Categorical
     from torchrl.objectives import ClipPPOLoss
 
-    from gapl.policy import make_actor_critic
+    from gapl.decision.policy import make_actor_critic
 
     torch.manual_seed(0)
     actor, critic = make_actor_critic(Categorical(N_ACTIONS), 4, N, len(FEATURES), d_model=16)
@@ -36,8 +36,8 @@ def save_policy_checkpoint(path, scenario, preset="wo_distiller", mask_actions=F
 
 @pytest.fixture(scope="module")
 def assets(tmp_path_factory):
-    from gapl.grounder import GrounderConfig, build_grounder
-    from gapl.grounder_train import save_grounder
+    from gapl.grounder.model import GrounderConfig, build_grounder
+    from gapl.grounder.train import save_grounder
 
     root = tmp_path_factory.mktemp("planners")
     out = {}

@@ -42,8 +42,8 @@ def load_recipe(name: str):
 
 def tiny_grounder_checkpoint(path: Path, n_vehicles: int = 5) -> Path:
     from gapl.envs import FEATURES
-    from gapl.grounder import GrounderConfig, build_grounder
-    from gapl.grounder_train import save_grounder
+    from gapl.grounder.model import GrounderConfig, build_grounder
+    from gapl.grounder.train import save_grounder
 
     torch.manual_seed(0)
     g = build_grounder(GrounderConfig(n_vehicles=n_vehicles, d_model=16, n_heads=2, n_layers=1))
@@ -157,11 +157,11 @@ def llm_answer(draw):
 
 @pytest.fixture(scope="module")
 def fuzz_env(tmp_path_factory):
-    from gapl.grounder_train import load_grounder
+    from gapl.grounder.train import load_grounder
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from gapl.pipeline import make_gapl_env
+    from gapl.decision.pipeline import make_gapl_env
     from gapl.transforms import DistillerTransform
-    from gapl.utility import Distiller
+    from gapl.decision.utility import Distiller
 
     llm = scripted_llm()
     ckpt = tiny_grounder_checkpoint(tmp_path_factory.mktemp("fuzz") / "g.pt")
@@ -315,7 +315,7 @@ def test_damaged_cache_database_is_rebuilt_by_the_evaluator(tmp_path, damage):
 # =============================================================== 3. kill -9 during grounder training
 @pytest.fixture(scope="module")
 def tiny_warmup(tmp_path_factory):
-    from gapl.warmup import WarmupConfig, generate_warmup
+    from gapl.effects.warmup import WarmupConfig, generate_warmup
 
     out = tmp_path_factory.mktemp("warmup") / "merge"
     cfg = WarmupConfig(scenario="merge", samples=100, horizon=2, vehicles_count=5, max_episode_steps=4, workers=1,
@@ -356,7 +356,7 @@ def _csv_steps(path: Path) -> list[int]:
 
 
 def test_kill9_during_grounder_training_then_resume(tiny_warmup, tmp_path):
-    from gapl.grounder_train import load_grounder, load_train_state
+    from gapl.grounder.train import load_grounder, load_train_state
 
     out = tmp_path / "g"
     cfg = grounder_cfg(tiny_warmup, out)
@@ -399,7 +399,7 @@ def test_kill9_during_grounder_training_then_resume(tiny_warmup, tmp_path):
 
 
 def test_grounder_resume_refuses_other_data_or_config(tiny_warmup, tmp_path):
-    from gapl.warmup import load_warmup
+    from gapl.effects.warmup import load_warmup
 
     recipe = load_recipe("train_grounder")
     cfg = grounder_cfg(tiny_warmup, tmp_path / "g", max_epochs=3, patience=3)
@@ -451,7 +451,7 @@ def test_main_job_kill9_resume_flaky_provider_and_no_secret_in_artifacts(tmp_pat
     * the key reached the provider but appears in no file of the run, the stages, the cache or
       the job's output.
     """
-    from gapl.warmup import load_warmup
+    from gapl.effects.warmup import load_warmup
 
     monkeypatch.setenv("OPENAI_API_KEY", SECRET)
     interval, total = 8, 64
@@ -576,7 +576,7 @@ def test_train_grounder_recipe_rejects_unknown_scenario_before_work(tmp_path):
     (dict(workers=2.5), r"workers=2.5 must be an integer"),
 ])
 def test_warmup_config_errors_name_field_and_allowed_values(tmp_path, kwargs, match):
-    from gapl.warmup import WarmupConfig
+    from gapl.effects.warmup import WarmupConfig
 
     with pytest.raises(ConfigError, match=match):
         WarmupConfig(out=str(tmp_path / "w"), **kwargs)
@@ -640,11 +640,11 @@ def test_hydra_rejects_unknown_keys_of_the_recipes():
 def first_ppo_batch(ckpt: Path, num_envs: int, seed: int = 0, frames: int = 12):
     from torchrl.collectors import Collector
 
-    from gapl.grounder_train import load_grounder
+    from gapl.grounder.train import load_grounder
     from gapl.llm.evaluator import LLMConfig
-    from gapl.pipeline import make_gapl_env
-    from gapl.policy import make_actor_critic
-    from gapl.utility import Distiller, RunningNorm
+    from gapl.decision.pipeline import make_gapl_env
+    from gapl.decision.policy import make_actor_critic
+    from gapl.decision.utility import Distiller, RunningNorm
 
     g, _ = load_grounder(ckpt)
     torch.manual_seed(seed)

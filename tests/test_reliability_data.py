@@ -28,7 +28,7 @@ import torch
 
 from fault_counts import count
 from gapl.locks import DirLock, LockedError
-from gapl.warmup import WarmupConfig, WarmupDataError, chunk_path, generate_warmup, load_warmup
+from gapl.effects.warmup import WarmupConfig, WarmupDataError, chunk_path, generate_warmup, load_warmup
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(scenario="merge", horizon=2, vehicles_count=5, max_episode_steps=4, seed=5, workers=1)
@@ -104,7 +104,7 @@ def test_damaged_warmup_data_is_refused_then_rebuilt_from_the_chunks(damage, ref
     assert "rebuilds the dataset from the episode chunks" in str(err.value)
     assert {p: p.stat().st_size for p in (out / "data").glob("*")} == before  # the load did not "repair" anything
     chunks = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("ep*.npz")}
-    with caplog.at_level(logging.WARNING, logger="gapl.warmup"):
+    with caplog.at_level(logging.WARNING, logger="gapl.effects.warmup"):
         generate_warmup(cfg, progress=False)
     assert "rebuilding the dataset from the chunks" in caplog.text
     _same_as_reference(out, reference)
@@ -139,7 +139,7 @@ def test_dataset_without_checksums_loads_after_a_size_check_and_is_upgraded(refe
     meta["format"] = "gapl-warmup-v1"
     del meta["files"]
     (out / "meta.json").write_text(json.dumps(meta))  # as written before the checksums existed
-    with caplog.at_level(logging.WARNING, logger="gapl.warmup"):
+    with caplog.at_level(logging.WARNING, logger="gapl.effects.warmup"):
         _same_as_reference(out, reference)
     assert "written without checksums" in caplog.text
     os.truncate(out / "data" / "observation.memmap", 64)
@@ -165,7 +165,7 @@ def test_damaged_chunk_is_generated_again(damage, reference, tmp_path, caplog):
     shutil.rmtree(out / "data")  # the dataset is assembled again from the chunks (as after a kill before assembly)
     (out / "meta.json").unlink()
     CHUNK_DAMAGE[damage](chunk_path(out, 1))
-    with caplog.at_level(logging.WARNING, logger="gapl.warmup"):
+    with caplog.at_level(logging.WARNING, logger="gapl.effects.warmup"):
         generate_warmup(cfg, progress=False)
     assert f"warm-up chunk {chunk_path(out, 1)} is damaged" in caplog.text
     _same_as_reference(out, reference)  # the episode depends on (seed, episode) only: the same data again
@@ -195,7 +195,7 @@ def _grounder_cfg(data: Path, out: Path, **train) -> dict:
 @pytest.fixture(scope="module")
 def trained(reference, tmp_path_factory):
     """A grounder trained by recipes/train_grounder.py (copied, never modified) and its weights."""
-    from gapl.grounder_train import load_grounder
+    from gapl.grounder.train import load_grounder
 
     out = tmp_path_factory.mktemp("grounder") / "g"
     load_recipe("train_grounder").run(_grounder_cfg(reference[0], out))
@@ -204,7 +204,7 @@ def trained(reference, tmp_path_factory):
 
 
 def _same_weights(path: Path, trained) -> None:
-    from gapl.grounder_train import load_grounder
+    from gapl.grounder.train import load_grounder
 
     model, _ = load_grounder(path)
     for (name, a), b in zip(model.state_dict().items(), trained[1].values()):
@@ -226,7 +226,7 @@ def _largest_member(path: Path) -> str:
 
 @pytest.mark.parametrize("damage", sorted(TORCH_DAMAGE))
 def test_damaged_grounder_checkpoint_is_named_then_retrained(damage, reference, trained, tmp_path, caplog):
-    from gapl.grounder_train import GrounderFileError, load_grounder
+    from gapl.grounder.train import GrounderFileError, load_grounder
 
     out = tmp_path / "g"
     shutil.copytree(trained[0], out)
@@ -252,14 +252,14 @@ def test_damaged_grounder_checkpoint_is_named_then_retrained(damage, reference, 
 
 @pytest.mark.parametrize("damage", sorted(TORCH_DAMAGE))
 def test_damaged_training_state_starts_the_training_over(damage, reference, trained, tmp_path, caplog):
-    from gapl.grounder_train import GrounderFileError, load_train_state
+    from gapl.grounder.train import GrounderFileError, load_train_state
 
     out = tmp_path / "g"
     shutil.copytree(trained[0], out)
     TORCH_DAMAGE[damage](out / "train_state.pt")
     with pytest.raises(GrounderFileError, match=rf"grounder training state '{out / 'train_state.pt'}' cannot be read"):
         load_train_state(out / "train_state.pt")
-    with caplog.at_level(logging.WARNING, logger="gapl.grounder"):
+    with caplog.at_level(logging.WARNING, logger="gapl.grounder.model"):
         prov = load_recipe("train_grounder").run(dict(_grounder_cfg(reference[0], out), resume=True))
     assert "starting the grounder training over" in caplog.text
     assert prov["epochs_run"] == 3 and load_train_state(out / "train_state.pt")["finished"]

@@ -5,7 +5,7 @@ import pytest
 
 from gapl.config import ConfigError
 from gapl.envs import highway_core, make_env
-from gapl.rollouts import RolloutConfig, simulate_effects
+from gapl.effects.rollouts import RolloutConfig, simulate_effects
 
 
 def _snapshot(core):

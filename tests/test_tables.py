@@ -1,11 +1,11 @@
-"""gapl.tables on a tiny fake result set with known means, stds and p-values."""
+"""gapl.experiments.tables on a tiny fake result set with known means, stds and p-values."""
 
 import math
 
 import pytest
 from scipy import stats
 
-from gapl.tables import (
+from gapl.experiments.tables import (
     PAPER, aggregate, best_baseline, confidence_interval, fmt_mean_std, fmt_p, markdown_table, welch,
 )
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gapl.config import ConfigError
-from gapl.warmup import WarmupConfig, generate_warmup, load_warmup
+from gapl.effects.warmup import WarmupConfig, generate_warmup, load_warmup
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(scenario="merge", horizon=2, vehicles_count=5, max_episode_steps=4, seed=7)

@@ -1,22 +1,6 @@
-"""GAPL stages as TorchRL transforms (installed as ``gapl.transforms``).
+"""Top-level entry point for the GAPL transforms: a re-export of :mod:`gapl.transforms` (each
+transform lives in its paper module's package). Importable from the repository root
+(``import transforms``); installed code imports ``gapl.transforms``."""
 
-Each paper component is one transform; the keys they write are documented constants:
-
-* :class:`GrounderTransform` -> ``GRO_EFFECTS_KEY = ("gapl", "gro_effects")``, ``[..., 5, 4]``
-* :class:`LLMEffectTransform` -> ``LLM_EFFECTS_KEY = ("gapl", "llm_effects")`` ``[..., 5, 4]``,
-  ``LLM_VALID_KEY`` ``[...]`` bool, ``LLM_CANDIDATES_KEY`` ``[..., 5]`` bool
-
-* :class:`DistillerTransform` -> ``U_LLM_KEY = ("gapl", "u_llm")``, ``U_GRO_KEY = ("gapl", "u_gro")``
-* :class:`ShapedRewardTransform` -> ``reward`` (shaped) and ``ENV_REWARD_KEY = ("gapl", "env_reward")``
-"""
-
-from gapl.transforms.decision import ENV_REWARD_KEY, U_GRO_KEY, U_LLM_KEY, DistillerTransform, ShapedRewardTransform
-
-from gapl.transforms.grounder import GRO_EFFECTS_KEY, GrounderTransform
-from gapl.transforms.llm import LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY, LLMEffectTransform
-
-__all__ = [
-    "ENV_REWARD_KEY", "U_GRO_KEY", "U_LLM_KEY", "DistillerTransform", "ShapedRewardTransform",
-    "GRO_EFFECTS_KEY", "GrounderTransform",
-    "LLM_CANDIDATES_KEY", "LLM_EFFECTS_KEY", "LLM_VALID_KEY", "LLMEffectTransform",
-]
+from gapl.transforms import *  # noqa: F403
+from gapl.transforms import __all__  # noqa: F401

@@ -13,7 +13,7 @@ Accepted: a JSON array of 5 objects (the Appendix B format) or an object wrappin
   answers 30 for 30 % is miscalibrated and gets a retry instead of a silently wrong number);
 * ``Energy`` must be ``>= 0`` (a sum of squares);
 * ``Comfort`` follows the prompt's sign (a negative sum); it is converted to gapl's convention
-  (positive discomfort, see :mod:`gapl.effects`) as ``o_C = -Comfort``, whatever its sign;
+  (positive discomfort, see :mod:`gapl.effects.functions`) as ``o_C = -Comfort``, whatever its sign;
 * ``Explanation`` is optional text, kept only for logs and never interpreted.
 
 Hostile answers: the scan is linear in the answer's length. Candidate values start at a ``[`` or

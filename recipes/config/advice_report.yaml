@@ -2,7 +2,7 @@
 # Generates (or reuses, resumes, extends) a many-rollout truth set per scenario and scores every effect
 # source on it: the simulator with K = 1 (always), the grounder checkpoint(s) in `grounder`, the LLM in `llm`.
 scenarios: [highway, merge]   # highway | merge | roundabout | intersection
-truth:                        # gapl.advice.TruthConfig (the same defaults; a test checks they agree)
+truth:                        # gapl.evaluation.advice.TruthConfig (the same defaults; a test checks they agree)
   states: 300                 # split equally over the policies
   policies: [random, idm_mobil]  # random | idm_mobil | ppo (ppo needs checkpoint)
   checkpoint: null            # recipes/gapl_ppo.py checkpoint.pt of the ppo behaviour policy; "{scenario}" replaced

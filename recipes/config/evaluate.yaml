@@ -11,7 +11,7 @@ max_steps: null            # cap on decision steps per episode (null: the env's 
 checkpoint: null           # ppo / gapl: a recipes/gapl_ppo.py checkpoint.pt; "{seed}" is replaced by each seed
 grounder: artifacts/grounder/${scenario}-n${env.vehicles_count}/grounder.pt  # saycan, rollout, world_model, greedy
 shaped_from: null          # a GAPL run's checkpoint.pt ("{seed}" replaced): each episode's shaped_return under
-                           # that run's shaped reward (gapl.shaped_return; docs/metrics.md); null: not scored
+                           # that run's shaped reward (gapl.evaluation.shaped_return; docs/metrics.md); null: not scored
 env:
   vehicles_count: 10       # N
   knobs: {}                # lanes_count, vehicles_density, duration, ... (gapl.envs.scenario_config); fast_sim: false = stock highway-env (default true: gapl.envs.fast_sim, bit-identical)

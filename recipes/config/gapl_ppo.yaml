@@ -66,7 +66,7 @@ ppo:
   seq_len: 4               # frames seen by the Transformer policy
   d_model: 64
   max_grad_norm: 0.5
-collector:                 # how training batches are collected (gapl.pipeline.TrainingCollection); on-policy either way:
+collector:                 # how training batches are collected (gapl.decision.pipeline.TrainingCollection); on-policy either way:
                            # each batch of ppo.frames_per_batch frames comes from the current policy, the update runs
                            # while no env steps, the next batch starts from the updated weights
   kind: multi_sync         # multi_sync: TorchRL MultiSyncCollector, `workers` processes each stepping num_envs/workers
@@ -79,7 +79,7 @@ eval:
   every_frames: 0          # learning curve: also evaluate every so many training frames (and at frame 0) and
                            # append a row to <out>/curve.csv; a multiple of ppo.frames_per_batch; 0: final only
   curve_episodes: 8        # episodes per curve point, fixed env seeds = recipes/evaluate.py seeds=[10000]
-                           # (gapl.curves.curve_env_seeds; docs/learning_curves.md)
+                           # (gapl.experiments.curves.curve_env_seeds; docs/learning_curves.md)
   video: false             # MP4 + GIF of the saved policy in <out>/videos, effects panel beside the road (gapl.video)
   video_episodes: 1        # eval.video=true: how many episodes get a video
 progress: true

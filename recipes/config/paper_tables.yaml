@@ -15,7 +15,7 @@ progress: true             # one line per finished cell
 llm:
   model: gapl-rules/v1     # any litellm model string; gapl-rules/v1 is rule-based, not a language model
   cache_path: artifacts/llm_cache.sqlite
-# Table 1 columns, in order (gapl/planners.py; docs/baselines.md): trained methods first.
+# Table 1 columns, in order (gapl/evaluation/planners.py; docs/baselines.md): trained methods first.
 method_labels:
   gapl: GAPL
   ppo: PPO (plain, wo_distiller)

@@ -1,4 +1,4 @@
-# Warm-up dataset for the Simulation-based Effect Grounder (gapl/warmup.py documents the format).
+# Warm-up dataset for the Simulation-based Effect Grounder (gapl/effects/warmup.py documents the format).
 # Override any key on the command line: python recipes/warmup.py scenario=merge samples=2000
 scenario: highway        # highway | merge | roundabout | intersection
 samples: 24000           # (state, action) samples, the paper's warm-up size; states = samples / 5
@@ -14,7 +14,7 @@ seed: 0
 out: artifacts/warmup/${scenario}
 max_episode_steps: 200   # cap on decision steps per warm-up episode
 behaviour: random        # random (the paper: uniform random actions) | mixed (every other episode IDM/MOBIL
-                         # with epsilon random actions; gapl/warmup.py WARMUP_BEHAVIOURS)
+                         # with epsilon random actions; gapl/effects/warmup.py WARMUP_BEHAVIOURS)
 epsilon: 0.2             # behaviour=mixed: random-action chance in the IDM/MOBIL episodes
 common_seeds: false      # true: the 5 actions of a state share their rollouts' perturbation seeds
 progress: true           # tqdm bar

@@ -34,7 +34,7 @@ import numpy as np
 
 from gapl.actions import N_ACTIONS
 from gapl.config import ConfigError, check_choice, check_float, check_int, deep_merge
-from gapl.effects import ego_control
+from gapl.effects.functions import ego_control
 
 SCENARIOS: dict[str, str] = {
     "highway": "highway-fast-v0",

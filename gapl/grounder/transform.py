@@ -10,10 +10,10 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from gapl.actions import N_ACTIONS
-from gapl.effects import N_EFFECTS
+from gapl.effects.functions import N_EFFECTS
 
 GRO_EFFECTS_KEY = ("gapl", "gro_effects")
-"""``[..., 5, 4]``: o^GRO per action (index order of gapl.actions), effect order of gapl.effects."""
+"""``[..., 5, 4]``: o^GRO per action (index order of gapl.actions), effect order of gapl.effects.functions."""
 
 
 class GrounderTransform(Transform):
@@ -46,7 +46,7 @@ class GrounderTransform(Transform):
         if (checkpoint is None) == (model is None):
             raise ValueError("GrounderTransform needs exactly one of checkpoint= or model=")
         if checkpoint is not None:
-            from gapl.grounder_train import load_grounder
+            from gapl.grounder.train import load_grounder
 
             model, self.meta = load_grounder(checkpoint, scenario=scenario, n_vehicles=n_vehicles, features=features)
         else:

@@ -7,10 +7,10 @@ with one rollout) against many-rollout simulator truth.
 
 **Truth sets** (:class:`TruthConfig`, :func:`generate_truth`, :func:`load_truth`). Behaviour
 policies (:data:`BEHAVIOURS`: ``random``, ``idm_mobil`` and, given a ``recipes/gapl_ppo.py``
-checkpoint, ``ppo``; all from :mod:`gapl.planners`) drive episodes with their own seeds (default
+checkpoint, ``ppo``; all from :mod:`gapl.evaluation.planners`) drive episodes with their own seeds (default
 base 1000; warm-up sets use 0 and 1). In each episode a state is sampled every ``stride`` decision
 steps from a random offset in ``[0, stride)``, at most ``per_episode`` states, and each of the 5
-actions is evaluated with ``K`` perturbed rollouts of length ``L`` (:func:`gapl.rollouts.simulate_effects`,
+actions is evaluated with ``K`` perturbed rollouts of length ``L`` (:func:`gapl.effects.rollouts.simulate_effects`,
 the grounder's own targets), plus one **independent** rollout per action with other seeds (the
 "simulator K = 1" source: the noise ceiling of any learned source trained on K = 1 targets). The
 ``states`` are split over the policies in equal parts (the first policies get the remainder).
@@ -35,7 +35,7 @@ ego_position      [S, 2] f32     the scene facts the LLM prompt needs (:data:`SC
 ego_heading ...   [S]            ... ``speed``, ``ego_lane``, ``lanes_count``, ``can_lane_left/right``
 ================= ============== =========================================================
 
-**psi** (:func:`psi_values`) is :func:`gapl.utility.psi` with fixed normalisation statistics:
+**psi** (:func:`psi_values`) is :func:`gapl.decision.utility.psi` with fixed normalisation statistics:
 those of a grounder checkpoint (``target_mean`` / ``target_std``: the utility the grounder's
 advice enters) when one is given, else mean and std of the truth set's own effects over all
 (state, action) pairs. The same statistics score the truth and every source of a report.
@@ -66,7 +66,7 @@ import numpy as np
 
 from gapl.actions import ACTION_NAMES, N_ACTIONS
 from gapl.config import ConfigError, check_choice, check_float, check_int
-from gapl.effects import EFFECT_NAMES, N_EFFECTS
+from gapl.effects.functions import EFFECT_NAMES, N_EFFECTS
 from gapl.io import atomic_save_npz, atomic_write_bytes, atomic_write_json, package_versions, remove_stale_temps
 
 BEHAVIOURS: tuple[str, ...] = ("random", "idm_mobil", "ppo")
@@ -164,7 +164,7 @@ class TruthConfig:
         return kwargs
 
     def rollout_config(self, num_rollouts: int | None = None):
-        from gapl.rollouts import RolloutConfig
+        from gapl.effects.rollouts import RolloutConfig
 
         return RolloutConfig(self.horizon, num_rollouts or self.num_rollouts, self.gamma, True, self.speed_jitter)
 
@@ -206,7 +206,7 @@ _CACHE: dict[str, Any] = {}
 
 def _env_and_planner(cfg: TruthConfig, policy: str):
     from gapl.envs import make_gym_env
-    from gapl.planners import make_planner
+    from gapl.evaluation.planners import make_planner
 
     key = json.dumps([cfg.scenario, cfg.env_kwargs(), policy, cfg.checkpoint if policy == "ppo" else None],
                      sort_keys=True)
@@ -230,7 +230,7 @@ def run_episode(cfg: TruthConfig, policy: str, episode: int) -> tuple[str, int, 
     """Drive episode ``episode`` of ``policy``, evaluate its sampled states, write the chunk.
 
     Returns ``(policy, episode, states)``."""
-    from gapl.rollouts import simulate_effects
+    from gapl.effects.rollouts import simulate_effects
 
     env, planner = _env_and_planner(cfg, policy)
     reset_seed, planner_seed, sample_rng, rollout_ss = episode_seeds(cfg.seed, policy, episode)
@@ -486,7 +486,7 @@ def load_truth(path: str | os.PathLike) -> TruthSet:
     meta_path, data_path = path / "meta.json", path / "truth.npz"
     if not meta_path.is_file() or not data_path.is_file():
         raise FileNotFoundError(f"truth set {str(path)!r}: no meta.json and truth.npz (generate it with "
-                                "recipes/advice_report.py or gapl.advice.generate_truth)")
+                                "recipes/advice_report.py or gapl.evaluation.advice.generate_truth)")
     meta = json.loads(meta_path.read_text())
     if meta.get("format") != TRUTH_FORMAT:
         raise ConfigError(f"truth set {str(path)!r}: format {meta.get('format')!r}, expected {TRUTH_FORMAT!r}")
@@ -522,10 +522,10 @@ def truth_stats(effects: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def psi_values(effects: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
-    """psi of effects ``[..., 4]`` -> ``[...]`` (:func:`gapl.utility.psi`) as float64 numpy."""
+    """psi of effects ``[..., 4]`` -> ``[...]`` (:func:`gapl.decision.utility.psi`) as float64 numpy."""
     import torch
 
-    from gapl.utility import psi
+    from gapl.decision.utility import psi
 
     t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
     return psi(t(effects), t(mean), t(std)).numpy()
@@ -633,7 +633,7 @@ def score_source(pred: np.ndarray, truth: TruthSet, mean: np.ndarray, std: np.nd
 def check_grounder(path: str | os.PathLike, scenario: str, vehicles_count: int):
     """Load a grounder checkpoint for ``scenario`` and ``N``; errors name the ``grounder`` field."""
     from gapl.envs import FEATURES
-    from gapl.grounder_train import load_grounder
+    from gapl.grounder.train import load_grounder
 
     if not os.path.isfile(path):
         raise FileNotFoundError(f"grounder={str(path)!r} does not exist (recipes/train_grounder.py makes one)")
@@ -647,7 +647,7 @@ def grounder_effects(path: str | os.PathLike, truth: TruthSet) -> tuple[np.ndarr
     """The grounder's effects ``[S, 5, 4]`` on the truth states, and the model (for its statistics)."""
     import torch
 
-    from gapl.grounder_train import predict
+    from gapl.grounder.train import predict
 
     model, _ = check_grounder(path, truth.scenario, int(truth.config["vehicles_count"]))
     pred = predict(model, torch.as_tensor(truth["observation"], dtype=torch.float32)).numpy()

@@ -5,10 +5,10 @@ Every planner drives the gym env of :func:`gapl.envs.make_gym_env` through the 5
 
     planner.reset(env, seed)            # after env.reset(); seed: per-episode planner randomness
     a = planner.act(env, obs, info)     # obs [N, F], info: gapl.envs info keys; returns 0..4
-    planner.on_episode_end(record)      # a gapl.metrics.EpisodeRecord (Reflexion learns from it)
+    planner.on_episode_end(record)      # a gapl.evaluation.metrics.EpisodeRecord (Reflexion learns from it)
 
 A planner may read the env's state (``highway_core(env)``) or clone it
-(:func:`gapl.rollouts.clone_env`), never step it. Registry (:data:`PLANNERS`; what each one is and
+(:func:`gapl.effects.rollouts.clone_env`), never step it. Registry (:data:`PLANNERS`; what each one is and
 how it differs from the original method: ``docs/baselines.md``):
 
 =============  ==============  ===============================================================
@@ -110,7 +110,7 @@ class Planner:
         raise NotImplementedError
 
     def on_episode_end(self, record: Any) -> None:  # noqa: B027 - optional hook
-        """Called with the finished episode's :class:`gapl.metrics.EpisodeRecord`."""
+        """Called with the finished episode's :class:`gapl.evaluation.metrics.EpisodeRecord`."""
 
     def llm_counts(self) -> tuple[int, int]:
         """Cumulative ``(litellm calls, prompts evaluated)`` of this planner (0, 0 without an LLM)."""
@@ -186,7 +186,7 @@ class _Grounder:
         import torch
 
         from gapl.envs import FEATURES
-        from gapl.grounder_train import load_grounder
+        from gapl.grounder.train import load_grounder
 
         self.torch = torch
         self.model, self.meta = load_grounder(checkpoint, scenario=scenario, n_vehicles=vehicles_count,
@@ -203,7 +203,7 @@ class _Grounder:
         return self.last
 
     def psi(self, effects: np.ndarray) -> np.ndarray:
-        from gapl.utility import psi
+        from gapl.decision.utility import psi
 
         return psi(self.torch.as_tensor(effects, dtype=self.torch.float32), self.mean, self.std).numpy()
 
@@ -315,7 +315,7 @@ def load_policy_checkpoint(path: str | os.PathLike) -> tuple[Any, dict[str, Any]
     from torchrl.data import Categorical
 
     from gapl.envs import FEATURES
-    from gapl.policy import make_actor_critic
+    from gapl.decision.policy import make_actor_critic
     from gapl.runs import EVAL_FIX, load_run_checkpoint
 
     path = str(path)
@@ -537,7 +537,7 @@ class RolloutPlanner(Planner):
     """Plan-R1-like: the LLM's top-k candidates are simulated and the best by psi is executed.
 
     Each candidate is repeated for ``horizon`` steps in ``num_rollouts`` perturbed clones of the
-    live simulator state (:func:`gapl.rollouts.simulate_effects`, the grounder's own targets);
+    live simulator state (:func:`gapl.effects.rollouts.simulate_effects`, the grounder's own targets);
     their mean effects are scored by psi (warm-up statistics from the grounder checkpoint). The
     planner therefore has privileged, exact access to the simulator state.
     """
@@ -545,7 +545,7 @@ class RolloutPlanner(Planner):
     name = "rollout"
 
     def __init__(self, scenario, llm_config, options: PlannerOptions, grounder: _Grounder, env_knobs):
-        from gapl.rollouts import RolloutConfig
+        from gapl.effects.rollouts import RolloutConfig
 
         super().__init__()
         self.top_k = options.top_k
@@ -561,7 +561,7 @@ class RolloutPlanner(Planner):
         self.t = 0
 
     def act(self, env, obs, info):
-        from gapl.rollouts import simulate_effects
+        from gapl.effects.rollouts import simulate_effects
 
         cand = self.llm.candidates(obs, info, self.top_k) if self.llm is not None else np.arange(N_ACTIONS)
         cand = sorted(int(a) for a in cand)

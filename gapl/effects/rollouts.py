@@ -1,7 +1,7 @@
 """Stochastic simulator rollouts: the grounder's targets o^SIM (paper Eq. GRO four).
 
 From a live env state and an action ``a``: clone the state, perturb the other vehicles, repeat
-``a`` for ``L`` decision steps, aggregate the instantaneous effects (:mod:`gapl.effects`), and do
+``a`` for ``L`` decision steps, aggregate the instantaneous effects (:mod:`gapl.effects.functions`), and do
 this ``K`` times. The source env is never touched.
 
 Perturbation ``xi`` (the other drivers' unobserved behaviour), per clone:
@@ -34,7 +34,7 @@ import numpy as np
 
 from gapl.actions import N_ACTIONS
 from gapl.config import check_choice, check_float, check_int
-from gapl.effects import N_EFFECTS, aggregate_effects, ego_control, step_effects
+from gapl.effects.functions import N_EFFECTS, aggregate_effects, ego_control, step_effects
 
 ROLLOUT_LENGTHS = (8, 10, 12, 16)
 """The paper's rollout lengths L (Appendix A, Fig. 3). Others are accepted if positive."""
@@ -135,7 +135,7 @@ def simulate_effects(
 
     Returns:
         ``(mean, std)``, each ``[len(actions), 4]`` (``[5, 4]`` by default) in
-        :data:`gapl.effects.EFFECT_NAMES` order; ``std`` is the spread over the ``K`` rollouts
+        :data:`gapl.effects.functions.EFFECT_NAMES` order; ``std`` is the spread over the ``K`` rollouts
         (zeros when ``K == 1``).
     """
     from gapl.envs import highway_core

@@ -6,7 +6,7 @@ property of the env: it needs a trained distiller, the running statistics of ``N
 weights and the LLM and grounder effects of every visited state. So a method's shaped return is
 defined **relative to one GAPL training run** (``recipes/gapl_ppo.py``'s ``checkpoint.pt``):
 
-1. the run's transformed env is rebuilt (:func:`gapl.pipeline.make_gapl_env_from_config`: the
+1. the run's transformed env is rebuilt (:func:`gapl.decision.pipeline.make_gapl_env_from_config`: the
    same LLMEffectTransform, GrounderTransform, DistillerTransform and ShapedRewardTransform) with
    its distiller and reward normalisation as saved, frozen (``update_reward_norm=False``:
    ``Nor(r_env)`` is not updated by the replay);
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from gapl.pipeline import LEGACY_ENV_REWARD_NORM
+from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM
 
 SHAPED_PRESETS = ("gapl", "wo_llm", "wo_sim")
 """Training presets whose run has a shaped reward (``wo_distiller`` is plain PPO on the env reward)."""
@@ -51,9 +51,9 @@ class ShapedReturnScorer:
 
         from gapl.config import ConfigError
         from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-        from gapl.pipeline import make_gapl_env_from_config
+        from gapl.decision.pipeline import make_gapl_env_from_config
         from gapl.runs import EVAL_FIX, load_run_checkpoint
-        from gapl.utility import Distiller, RunningNorm
+        from gapl.decision.utility import Distiller, RunningNorm
 
         self.checkpoint = str(checkpoint)
         if not Path(self.checkpoint).is_file():

@@ -9,7 +9,7 @@ four heads, so **one forward pass predicts all 5 actions** for a batch of states
 * reward head   -> ``o_R``  (linear, de-normalised with the stored mean / std)
 * crash head    -> ``o_P``  in ``[0, 1]`` (a logit through a sigmoid; trained with BCE, see below)
 * energy head   -> ``o_E``  (linear, de-normalised)
-* comfort head  -> ``o_C``  (linear, de-normalised; positive = discomfort, see gapl.effects)
+* comfort head  -> ``o_C``  (linear, de-normalised; positive = discomfort, see gapl.effects.functions)
 
 Training targets: reward, energy and comfort are standardised per dimension with the training
 split's mean and std (stored in the model's buffers, so a checkpoint carries its normalisation);
@@ -30,7 +30,7 @@ from torch import nn
 
 from gapl.actions import N_ACTIONS
 from gapl.config import check_choice, check_float, check_int
-from gapl.effects import N_EFFECTS
+from gapl.effects.functions import N_EFFECTS
 
 CRASH = 1
 REGRESSED = (0, 2, 3)  # reward, energy, comfort: standardised + MSE
@@ -166,12 +166,12 @@ def build_grounder(cfg: GrounderConfig) -> _Base:
 
 
 def psi_standardized(z: torch.Tensor, crash: torch.Tensor) -> torch.Tensor:
-    """psi (``gapl.utility.psi``) of standardised effects ``z [..., 4]`` with crash probability ``crash [...]``.
+    """psi (``gapl.decision.utility.psi``) of standardised effects ``z [..., 4]`` with crash probability ``crash [...]``.
 
     Reward, energy and comfort in ``z`` are already ``Nor(o)`` (the grounder's own statistics, the
     ones psi uses downstream), so this equals ``psi`` of the de-normalised effects exactly.
     """
-    from gapl.utility import UTILITY_WEIGHTS
+    from gapl.decision.utility import UTILITY_WEIGHTS
 
     w_p, w_e, w_c = UTILITY_WEIGHTS
     return z[..., 0] - w_p * crash - w_e * z[..., 2] - w_c * z[..., 3]

@@ -44,7 +44,7 @@ done and how the candidates are found:
 Nothing is patched globally: the replacements are subclasses, installed per env instance
 (``_FastEnv`` swaps the road's, network's and observation's classes after each reset and maps
 ``other_vehicles_type`` to the fast vehicle subclass), so stock envs in the same process stay
-stock. Everything is picklable and deep-copyable (``gapl.rollouts.clone_env``).
+stock. Everything is picklable and deep-copyable (``gapl.effects.rollouts.clone_env``).
 
 **Version guard.** The exactness argument depends on highway-env's source. :data:`CHECKED_VERSION`
 is the version it was checked against and :data:`SOURCE_HASHES` the SHA-256 of
@@ -203,7 +203,7 @@ def check_version(installed: str | None = None, hashes: dict[str, str] | None = 
         return
     installed = importlib.metadata.version("highway-env") if installed is None else installed
     fix = ("set fast_sim=False (recipes: env.knobs.fast_sim=false; warm-up: env.fast_sim=false) to run stock "
-           "highway-env, or re-check envs/fast_sim.py against the new source and update CHECKED_VERSION and "
+           "highway-env, or re-check gapl/envs/fast_sim.py against the new source and update CHECKED_VERSION and "
            "SOURCE_HASHES")
     if installed != CHECKED_VERSION:
         raise FastSimUnavailable(

@@ -35,14 +35,14 @@ import numpy as np
 import torch
 
 from gapl.config import ConfigError, check_float, check_int
-from gapl.effects import EFFECT_NAMES
-from gapl.grounder import GrounderConfig, build_grounder, grounder_loss
+from gapl.effects.functions import EFFECT_NAMES
+from gapl.grounder.model import GrounderConfig, build_grounder, grounder_loss
 from gapl.io import atomic_write_bytes, package_versions, remove_stale_temps
 
 CHECKPOINT_FORMAT = "gapl-grounder-v1"
 TRAIN_STATE_FORMAT = "gapl-grounder-train-state-v1"
 
-log = logging.getLogger("gapl.grounder")
+log = logging.getLogger("gapl.grounder.model")
 
 
 class GrounderFileError(ConfigError):
@@ -71,7 +71,7 @@ class TrainConfig:
     patience: int = 20  # epochs without validation improvement before stopping
     val_fraction: float = 0.2  # fraction of *episodes* held out
     seed: int = 0
-    psi_weight: float = 0.0  # weight of the centred-utility (advice) loss, gapl.grounder.grounder_loss; 0 = effects only
+    psi_weight: float = 0.0  # weight of the centred-utility (advice) loss, gapl.grounder.model.grounder_loss; 0 = effects only
 
 
     def __post_init__(self):

@@ -11,7 +11,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from gapl.actions import N_ACTIONS
-from gapl.effects import N_EFFECTS
+from gapl.effects.functions import N_EFFECTS
 
 LLM_EFFECTS_KEY = ("gapl", "llm_effects")
 """``[..., 5, 4]`` float: o^LLM per action (env index order), gapl signs (comfort = discomfort)."""

@@ -18,7 +18,7 @@ only on the scenario and the initial state, never on the method being evaluated:
   longitudinal coordinate on its lane.
 
 ADE and FDE compare the executed positions after steps ``1..T`` with target points ``1..T``
-(``T`` = decision steps executed). Energy and comfort reuse :func:`gapl.effects.step_effects`
+(``T`` = decision steps executed). Energy and comfort reuse :func:`gapl.effects.functions.step_effects`
 (``g_e = acc^2 + steer^2``, ``g_c = (acc_t - acc_{t-1})^2``; comfort is a positive *discomfort*
 sum, larger is worse, the sign convention of all of gapl).
 """
@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from gapl.effects import step_effects
+from gapl.effects.functions import step_effects
 
 # ------------------------------------------------------------------------------------------ errors
 
@@ -76,7 +76,7 @@ def energy_comfort(acceleration: Sequence[float], steering: Sequence[float], cra
 
     ``acceleration[t]``, ``steering[t]``, ``crashed[t]``: the ego's command and crash flag after
     decision step ``t``; ``acceleration0``/``steering0``: the command before the first step. The
-    crash step reuses the previous command, as :func:`gapl.effects.step_effects` defines.
+    crash step reuses the previous command, as :func:`gapl.effects.functions.step_effects` defines.
     """
     if not len(acceleration) == len(steering) == len(crashed):
         raise ValueError("acceleration, steering and crashed must have one entry per step")
@@ -626,7 +626,7 @@ def driving_summary(records: Sequence[EpisodeRecord | dict[str, Any]]) -> dict[s
 
 
 def _t_interval(stat: dict[str, Any]) -> list[float] | None:
-    from gapl.tables import confidence_interval
+    from gapl.experiments.tables import confidence_interval
 
     ci = confidence_interval(stat)
     return None if ci is None else [float(ci[0]), float(ci[1])]
@@ -634,7 +634,7 @@ def _t_interval(stat: dict[str, Any]) -> list[float] | None:
 
 def _interval(metric: str, stat: dict[str, Any], rows: Sequence[dict[str, Any]]) -> list[float] | None:
     """95 % interval over episodes: Wilson's for the 0/1 :data:`RATE_METRICS`, Student's t for the others."""
-    from gapl.tables import wilson_interval
+    from gapl.experiments.tables import wilson_interval
 
     if metric in RATE_METRICS:
         flags = [bool(r[metric]) for r in rows if r.get(metric) is not None]

@@ -9,7 +9,7 @@ tensordict) and the env reward of the step (the output), and write:
   ``u_gro = alpha psi(o^GRO[a]) + (1 - alpha) Nor(r_env)``; where the LLM answer was invalid,
   ``u_llm`` falls back to ``u_gro`` (counted in ``llm_fallback_steps``; in the ``llm_only`` mode of
   the w/o SIM ablation, which has no grounder, the utility term is 0 instead). With
-  ``baseline="actions"`` (the default, see ``gapl.utility.UTILITY_BASELINES``) the utility of the
+  ``baseline="actions"`` (the default, see ``gapl.decision.utility.UTILITY_BASELINES``) the utility of the
   executed action is taken relative to the mean utility of the 5 actions in the same state, i.e.
   ``D(o^LLM[a]) - mean_b D(o^LLM[b])`` and ``psi(o^GRO[a]) - mean_b psi(o^GRO[b])``;
   ``baseline="none"`` is the paper's formula read literally.
@@ -24,8 +24,8 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from gapl.transforms.grounder import GRO_EFFECTS_KEY
-from gapl.transforms.llm import LLM_EFFECTS_KEY, LLM_VALID_KEY
+from gapl.grounder.transform import GRO_EFFECTS_KEY
+from gapl.llm.transform import LLM_EFFECTS_KEY, LLM_VALID_KEY
 
 U_LLM_KEY = ("gapl", "u_llm")
 U_GRO_KEY = ("gapl", "u_gro")
@@ -47,9 +47,9 @@ class DistillerTransform(Transform):
     """Grounding distiller: writes the LLM and grounder utilities of the executed action.
 
     Args:
-        distiller: a :class:`gapl.utility.Distiller` (trained jointly with PPO; used here without grad).
+        distiller: a :class:`gapl.decision.utility.Distiller` (trained jointly with PPO; used here without grad).
         alpha: distiller weight (paper 0.9).
-        reward_norm: a :class:`gapl.utility.RunningNorm` for ``Nor(r_env)``.
+        reward_norm: a :class:`gapl.decision.utility.RunningNorm` for ``Nor(r_env)``.
         env_reward_norm: ``"running"``: ``Nor(r_env)`` standardises with ``reward_norm``'s running
             statistics; ``"none"``: the raw ``r_env`` (what every run made before 2026-12-15 got,
             because of the pitfall below).
@@ -65,7 +65,7 @@ class DistillerTransform(Transform):
     def __init__(self, distiller, alpha: float = 0.9, reward_norm=None, weights=None, mode: str = "distill",
                  baseline: str = "actions", env_reward_norm: str = "running", update_norm: bool = True):
         from gapl.config import check_choice, check_float
-        from gapl.utility import UTILITY_BASELINES, UTILITY_WEIGHTS, RunningNorm
+        from gapl.decision.utility import UTILITY_BASELINES, UTILITY_WEIGHTS, RunningNorm
 
         super().__init__(in_keys=[LLM_EFFECTS_KEY, GRO_EFFECTS_KEY, "action", "reward"], out_keys=[U_LLM_KEY, U_GRO_KEY])
         self.alpha = check_float("alpha", alpha, min_value=0.0, max_value=1.0)
@@ -82,7 +82,7 @@ class DistillerTransform(Transform):
 
     @torch.no_grad()
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        from gapl.utility import executed_utility, psi
+        from gapl.decision.utility import executed_utility, psi
 
         action = tensordict.get("action")
         reward = next_tensordict.get("reward")  # [..., 1]

@@ -13,7 +13,7 @@ Three parts (``docs/learning_curves.md``):
   (``curves-<scenario>.csv``, ``.png`` and ``curves.md``).
 
 Example:
-    >>> from gapl.curves import curve_env_seeds
+    >>> from gapl.experiments.curves import curve_env_seeds
     >>> len(curve_env_seeds(4))
     4
 """
@@ -103,7 +103,7 @@ def curve_due(frames: int, every_frames: int) -> bool:
 def curve_row(batch: int, frames: int, episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """One curve point from the main job's evaluation episodes (``recipes/gapl_ppo.py``'s records:
     ``crashed``, ``success``, ``return_env``, ``return_shaped``, ``mean_speed``, ``progress``, ``action_entropy``)."""
-    from gapl.metrics import driving_summary
+    from gapl.evaluation.metrics import driving_summary
 
     n = len(episodes)
     if n == 0:
@@ -149,7 +149,7 @@ def read_curve_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
 # ------------------------------------------------------------------------------ the plan
 
 VARIANT_PRESETS = {"gapl": "gapl", "ppo": "wo_distiller", "wo_llm": "wo_llm", "wo_sim": "wo_sim"}
-"""Variant name -> ``recipes/gapl_ppo.py`` preset (``gapl.pipeline.PRESETS``)."""
+"""Variant name -> ``recipes/gapl_ppo.py`` preset (``gapl.decision.pipeline.PRESETS``)."""
 
 VARIANT_LABELS = {"gapl": "GAPL", "ppo": "PPO (plain, wo_distiller)", "wo_llm": "w/o LLM", "wo_sim": "w/o SIM"}
 
@@ -210,7 +210,7 @@ def _cli_value(v: Any) -> str:
     return str(v)
 
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MAIN_RECIPE = ROOT / "recipes" / "gapl_ppo.py"
 EVAL_RECIPE = ROOT / "recipes" / "evaluate.py"
 FIXED_TRAIN_KEYS = ("scenario", "preset", "seed", "out", "resume", "ppo.total_frames", "eval.every_frames",
@@ -450,8 +450,8 @@ def run_plan(jobs: Sequence[Job], cfg: CurvesConfig, log: Callable[[str], None] 
 
 def mean_ci(values: Sequence[float]) -> tuple[float | None, float | None, float | None]:
     """Mean and Student-t 95 % interval of ``values`` (interval ``None`` for fewer than 2 values)."""
-    from gapl.tables import aggregate as stat_of
-    from gapl.tables import confidence_interval
+    from gapl.experiments.tables import aggregate as stat_of
+    from gapl.experiments.tables import confidence_interval
 
     vals = [float(v) for v in values if v is not None]
     if not vals:
@@ -567,7 +567,7 @@ def _fmt_ci(triple: tuple[float | None, float | None, float | None]) -> str:
 
 def markdown(scenario: str, summary: dict[str, Any], baselines: dict[str, dict[str, Any]]) -> str:
     """One scenario's section of ``curves.md``."""
-    from gapl.tables import markdown_table
+    from gapl.experiments.tables import markdown_table
 
     ppo = summary["ppo_final_success"]
     lines = [f"## {scenario}", "",

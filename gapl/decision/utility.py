@@ -5,7 +5,7 @@ Paper, "Grounding Distiller Module" and "Distiller Training":
 * ``psi(o) = Nor(o_R) - w_P o_P - w_E Nor(o_E) - w_C Nor(o_C)`` with ``(w_P, w_E, w_C) = (20, 0.3, 0.2)``.
   **Comfort sign**: the paper writes ``+ w_C Nor(o_C)`` with the prompt's comfort, a negative sum
   (larger = more comfortable). gapl's ``o_C`` is the positive discomfort ``sum g_c`` (see
-  ``gapl.effects``), and standardisation is odd (``Nor(-x) = -Nor(x)``), so the same utility reads
+  ``gapl.effects.functions``), and standardisation is odd (``Nor(-x) = -Nor(x)``), so the same utility reads
   ``- w_C Nor(o_C)`` here. This is the only place the sign is handled.
 * ``Nor`` of effects is a **fixed** per-dimension standardisation taken from the warm-up data (the
   grounder checkpoint stores it as ``target_mean`` / ``target_std``); ``o_P`` is a probability and

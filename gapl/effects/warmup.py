@@ -1,7 +1,7 @@
 """Warm-up dataset for the Simulation-based Effect Grounder (paper: "Warm-up Pre-training").
 
 A uniform random policy drives episodes; at every visited state, o^SIM is computed for **all 5
-actions** by :func:`gapl.rollouts.simulate_effects`. One *sample* is one (state, action, o^SIM)
+actions** by :func:`gapl.effects.rollouts.simulate_effects`. One *sample* is one (state, action, o^SIM)
 triple, so a state gives 5 samples and the paper's 24k samples are 4.8k states.
 
 Work is split by episode: episode ``e`` is fully determined by ``(seed, e)`` (env reset seed,
@@ -70,9 +70,9 @@ from gapl.actions import N_ACTIONS
 from gapl.config import ConfigError, check_choice, check_float, check_int, check_keys
 from gapl.io import atomic_save_npz, atomic_write_json, package_versions, remove_stale_temps
 from gapl.locks import DirLock
-from gapl.rollouts import RolloutConfig, simulate_effects
+from gapl.effects.rollouts import RolloutConfig, simulate_effects
 
-log = logging.getLogger("gapl.warmup")
+log = logging.getLogger("gapl.effects.warmup")
 
 FORMAT = "gapl-warmup-v2"  # v2: meta.json lists the size and SHA-256 of every data file
 CHUNK_KEYS = ("observation", "effects", "effects_std", "step")
@@ -189,7 +189,7 @@ def run_episode(cfg: WarmupConfig, episode: int) -> tuple[int, int]:
     obs, _ = env.reset(seed=reset_seed)
     driver = None  # None: uniform random actions
     if cfg.behaviour == "mixed" and episode % 2 == 1:
-        from gapl.planners import IDMMobilPlanner
+        from gapl.evaluation.planners import IDMMobilPlanner
 
         driver = IDMMobilPlanner()
     rcfg = cfg.rollout_config()
