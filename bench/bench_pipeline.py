@@ -19,7 +19,6 @@ Also the actor's decision latency at batch 1 (one observation stack [4, N, 5]), 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import statistics
 import tempfile
@@ -45,10 +44,9 @@ class _Clock:
 
 
 def _recipe():
-    spec = importlib.util.spec_from_file_location("gapl_ppo_recipe", ROOT / "recipes" / "gapl_ppo.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from gapl.decision import train
+
+    return train
 
 
 def train_fps(recipe, scenario: str, preset: str, kind: str, frames: int, tmp: Path, ckpt: Path) -> tuple[float, float]:

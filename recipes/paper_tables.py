@@ -580,6 +580,8 @@ def _seed_chunks(src: str, dst: str) -> int:
 
 def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
     """Run one cell in this (fresh) process; writes ``<dir>/result.json`` atomically and returns it."""
+    from gapl.decision import train
+    from gapl.evaluation import evaluate
     from gapl.io import atomic_write_json
     from gapl.locks import DirLock
 
@@ -590,7 +592,7 @@ def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
     t0 = time.time()
     cfg = json.loads(json.dumps(spec["config"]))
     if spec["kind"] == "artifact":
-        gp = _load_recipe("gapl_ppo")
+        gp = train
         seeded = _seed_chunks(spec["meta"]["seed_chunks_from"], cfg["warmup"]["out"]) \
             if spec["meta"].get("seed_chunks_from") else 0
         data, meta = gp.stage_warmup(cfg)
@@ -598,11 +600,11 @@ def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
         result = {"warmup": cfg["warmup"]["out"], "grounder": str(ckpt), "states": meta["states"],
                   "chunks_reused": seeded}
     elif spec["kind"] == "train":
-        result = _load_recipe("gapl_ppo").run(cfg)
+        result = train.run(cfg)
         result["history"] = json.loads((out / "history.json").read_text()) if (out / "history.json").exists() else []
         result["checkpoint"] = str(out / "checkpoint.pt")
     else:
-        summary = _load_recipe("evaluate" if spec["kind"] == "eval" else "shaped_return").run(cfg)
+        summary = evaluate.run(cfg) if spec["kind"] == "eval" else _load_recipe("shaped_return").run(cfg)
         result = {k: summary[k] for k in ("planner", "scenario", "n_episodes", "seeds", "collision_rate",
                                           "success_rate", "per_seed", "across_seeds", "ci95", "actions",
                                           "collision_free", "provenance")}

@@ -5,7 +5,6 @@ seeds, bad input named before any work, and a tiny ``recipes/learning_curves.py`
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import math
 import os
@@ -135,9 +134,8 @@ def test_main_job_rejects_bad_curve_settings_before_work(stages, tmp_path):
 def test_curve_episodes_are_evaluate_py_seed_10000_and_no_training_seed():
     from gapl.experiments.curves import CURVE_SEED, curve_env_seeds, training_env_seeds
 
-    spec = importlib.util.spec_from_file_location("recipe_evaluate_lc", ROOT / "recipes" / "evaluate.py")
-    evaluate = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(evaluate)
+    from gapl.evaluation import evaluate
+
     seeds = curve_env_seeds(16)
     assert seeds == [evaluate.episode_seeds(CURVE_SEED, i)[0] for i in range(16)]
     assert len(set(seeds)) == 16

@@ -8,6 +8,7 @@ with ``GAPL_FAULT_REPORT=<file>`` the totals of the session are written there as
 from __future__ import annotations
 
 import collections
+import importlib
 import importlib.util
 import json
 import math
@@ -34,6 +35,9 @@ from gapl.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 def load_recipe(name: str):
+    moved = {"gapl_ppo": "gapl.decision.train", "evaluate": "gapl.evaluation.evaluate"}  # recipes are thin
+    if name in moved:
+        return importlib.import_module(moved[name])
     spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

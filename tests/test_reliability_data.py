@@ -9,6 +9,7 @@ with ``GAPL_FAULT_REPORT=<file>`` the totals are added to that JSON file (as tes
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import json
 import logging
@@ -34,6 +35,9 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(scenario="merge", horizon=2, vehicles_count=5, max_episode_steps=4, seed=5, workers=1)
 SAMPLES = 50  # 10 states: 3 episodes of at most 4 steps
 def load_recipe(name: str):
+    moved = {"gapl_ppo": "gapl.decision.train", "evaluate": "gapl.evaluation.evaluate"}  # recipes are thin
+    if name in moved:
+        return importlib.import_module(moved[name])
     spec = importlib.util.spec_from_file_location(f"recipe_{name}_data", ROOT / "recipes" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

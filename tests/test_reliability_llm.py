@@ -10,6 +10,7 @@ with ``GAPL_FAULT_REPORT=<file>`` the totals are added to that JSON file (as tes
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import json
 import logging
@@ -39,6 +40,9 @@ def fake_key(monkeypatch):
 
 
 def load_recipe(name: str):
+    moved = {"gapl_ppo": "gapl.decision.train", "evaluate": "gapl.evaluation.evaluate"}  # recipes are thin
+    if name in moved:
+        return importlib.import_module(moved[name])
     spec = importlib.util.spec_from_file_location(f"recipe_{name}_llm", ROOT / "recipes" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

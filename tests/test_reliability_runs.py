@@ -9,7 +9,6 @@ truncated and garbage files, ``ENOSPC``/``EROFS`` raised by the real ``fsync`` o
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -95,10 +94,9 @@ def run_job(cmd: list[str], fault: str | None = None, timeout: float = 300) -> s
 
 
 def load_recipe():
-    spec = importlib.util.spec_from_file_location("recipe_gapl_ppo_runs", RECIPE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from gapl.decision import train
+
+    return train
 
 
 def compose(out: Path, stages: Path, *extra: str) -> dict:

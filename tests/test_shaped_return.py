@@ -2,6 +2,7 @@
 known answers, the inline / post-hoc round trip, a frozen reward normalisation, replay checks, errors."""
 
 import copy
+import importlib
 import importlib.util
 import json
 import subprocess
@@ -22,6 +23,9 @@ SCENARIO = "merge"
 
 
 def _recipe(name):
+    moved = {"gapl_ppo": "gapl.decision.train", "evaluate": "gapl.evaluation.evaluate"}  # recipes are thin
+    if name in moved:
+        return importlib.import_module(moved[name])
     spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

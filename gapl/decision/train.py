@@ -1,0 +1,652 @@
+"""GAPL end to end: ``python recipes/gapl_ppo.py scenario=merge`` (config: recipes/config/gapl_ppo.yaml).
+
+Stages, each reusing an existing artifact whose config matches:
+1. warm-up data (gapl.effects.warmup), 2. grounder (gapl.grounder.train), 3. joint training: clipped PPO
+(TorchRL ``ClipPPOLoss`` + ``GAE``) on the shaped reward with the distiller loss in the same
+optimizer step, L = lambda_PPO L_PPO + lambda_Dis L_Dis, 4. an evaluation summary.
+Checkpoints every ``checkpoint_every`` batches; ``resume=true`` continues after a kill.
+With ``eval.every_frames=N`` the training loop also evaluates the deterministic policy every N frames
+(:func:`curve_point`) and keeps the rows in the checkpoint and ``<out>/curve.csv``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from pathlib import Path
+
+
+
+
+def stage_warmup(cfg: dict):
+    from gapl.effects.warmup import WarmupConfig, generate_warmup, load_warmup
+
+    w = cfg["warmup"]
+    wcfg = WarmupConfig(scenario=cfg["scenario"], samples=w["samples"], horizon=w["horizon"],
+                        num_rollouts=w["num_rollouts"], vehicles_count=cfg["env"]["vehicles_count"],
+                        env=dict(cfg["env"]["knobs"]), workers=w["workers"], seed=0, out=w["out"])
+    generate_warmup(wcfg, progress=cfg["progress"])
+    return load_warmup(wcfg.out)
+
+
+def stage_grounder(cfg: dict, data, meta) -> Path:
+    from gapl.envs import FEATURES
+    from gapl.grounder.model import GrounderConfig
+    from gapl.grounder.train import (
+        GrounderFileError, TrainConfig, effect_metrics, load_grounder, plot_training_curves, predict, save_grounder,
+        split_by_episode, train_grounder,
+    )
+    from gapl.locks import DirLock
+
+    g = cfg["grounder"]
+    out = Path(g["out"])
+    ckpt = out / "grounder.pt"
+    tcfg = TrainConfig(lr=g["lr"], max_epochs=g["max_epochs"], patience=g["patience"])
+
+    def reusable(warn: bool) -> bool:  # a readable grounder.pt of this data and config (a damaged one is retrained)
+        if not ckpt.exists():
+            return False
+        try:
+            _, old = load_grounder(ckpt, scenario=cfg["scenario"], n_vehicles=cfg["env"]["vehicles_count"])
+        except GrounderFileError as err:
+            if warn:
+                import logging
+
+                logging.getLogger("gapl.gapl_ppo").warning("%s -- retraining it from the warm-up data", err)
+            return False
+        return old.get("data_identity") == meta["identity"] and old.get("data_states") == meta["states"] \
+            and old.get("train_config") == json.loads(json.dumps(tcfg.__dict__))
+
+    if reusable(warn=True):  # a finished grounder is read without the lock
+        return ckpt
+    with DirLock(out, what="grounder directory (grounder.out=)"):
+        if reusable(warn=False):  # another run finished it just before we took the lock
+            return ckpt
+        data = data.to_tensordict()
+        obs, eff = data["observation"], data["effects"]
+        tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
+        mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2])
+        model, hist = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, progress=cfg["progress"],
+                                     checkpoint=out / "train_state.pt", resume=cfg["resume"])
+        metrics = effect_metrics(predict(model, obs[va]).numpy(), eff[va].numpy())
+        save_grounder(ckpt, model, {"scenario": cfg["scenario"], "features": list(FEATURES),
+                                    "data_identity": meta["identity"], "data_states": meta["states"],
+                                    "train_config": tcfg.__dict__, "val_metrics": metrics})
+        plot_training_curves(hist, out / "curves.png", f"grounder on {cfg['scenario']}")
+    return ckpt
+
+
+def _summary_of(batch, key):
+    done = batch["next", "done"].squeeze(-1)
+    if key not in batch["next"].keys(True) or not done.any():
+        return None
+    return batch["next", key].squeeze(-1)[done].float()
+
+
+RESUME_STATE_KEYS = ("loss", "distiller", "reward_norm", "optim", "torch_rng", "batch", "frames", "config")
+"""What a ``checkpoint.pt`` must hold for ``resume=true`` (besides ``actor`` and ``history``, read when present)."""
+
+
+def load_resume_state(cfg: dict, out: Path) -> dict | None:
+    """The training state ``resume=true`` continues from (``None``: train from scratch), checked
+    before any work: a damaged ``checkpoint.pt``/``history.json`` or a checkpoint of another config
+    (:func:`gapl.runs.config_differences`) is a ``ConfigError`` naming the file and what to do.
+
+    The returned state always has ``history`` (rows of batches 1..``batch``): the checkpoint's own,
+    or, for a checkpoint written without it, ``history.json`` cut to the checkpoint's batches."""
+    import logging
+
+    from gapl.config import ConfigError
+    from gapl.runs import RESUME_FIX, config_differences, load_run_checkpoint, read_history
+
+    state_path = out / "checkpoint.pt"
+    if not cfg["resume"]:
+        return None
+    if not state_path.exists():
+        logging.getLogger("gapl.gapl_ppo").warning(
+            "resume=true: nothing to resume, %s does not exist; training from scratch", state_path)
+        return None
+    state = load_run_checkpoint(state_path, fix=RESUME_FIX)
+    missing = [k for k in RESUME_STATE_KEYS if k not in state]
+    if missing:
+        raise ConfigError(f"{state_path} is not a complete recipes/gapl_ppo.py checkpoint (missing {missing}): "
+                          f"{RESUME_FIX}")
+    diffs = config_differences(state["config"], cfg)
+    if diffs:
+        raise ConfigError(f"resume=true: {state_path} was written with another config (checkpoint -> now: "
+                          f"{'; '.join(diffs)}); resume with the checkpoint's values, choose another out=, or run "
+                          "with resume=false to train from scratch")
+    if "history" not in state:  # a checkpoint written without its history: history.json, cut to its batches
+        hist_path = out / "history.json"
+        rows = read_history(hist_path, fix=f"delete it to resume with no history rows before batch "
+                                            f"{state['batch']}, or restore it") if hist_path.exists() else []
+        state["history"] = [r for r in rows if isinstance(r.get("batch"), int) and r["batch"] <= state["batch"]]
+    return state
+
+
+def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dict, resume_state: dict | None = None,
+                budget=None, logger=None):
+    import torch
+
+    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+    from gapl.decision.pipeline import CollectorConfig, TrainingCollection
+    from gapl.decision.utility import Distiller, RunningNorm
+
+    p = cfg["ppo"]
+    torch.manual_seed(cfg["seed"])
+    mean, std = stats
+    distiller, reward_norm = Distiller(mean, std), RunningNorm()
+    uses_llm = cfg["preset"] in ("gapl", "wo_sim")
+    evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"]), budget=budget) if uses_llm else None
+    done_batches = resume_state["batch"] if resume_state else 0
+    # a resumed run goes on with new episodes (env seed offset by the batches done), not a replay of the first ones
+    # collection: collector.kind (gapl.decision.pipeline.TrainingCollection; both kinds on-policy alike)
+    collection = TrainingCollection(cfg, ckpt, distiller, reward_norm, evaluator, collector=CollectorConfig(
+        **cfg["collector"]), seed=cfg["seed"] + 1_000_003 * done_batches)
+    evaluate_curve = None
+    if cfg["eval"]["every_frames"]:  # learning-curve points (eval.every_frames; gapl.experiments.curves)
+        def evaluate_curve(actor, batch, frames):
+            return curve_point(cfg, ckpt, actor, distiller, reward_norm, batch, frames, budget=budget)
+    try:
+        return _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_times, resume_state, logger,
+                           evaluate_curve=evaluate_curve)
+    except BaseException:
+        collection.close()
+        raise
+
+
+@contextlib.contextmanager
+def _writing(path: Path):
+    """Around a ``gapl.io`` atomic write of ``path``: a failed write (full disk, read-only filesystem,
+    no permission) becomes a ``ConfigError`` naming the file; the previous version stays as it was."""
+    from gapl.config import ConfigError
+
+    try:
+        yield
+    except OSError as err:
+        raise ConfigError(f"cannot write {path} ({_os_reason(err)}): {_STORAGE_FIX}") from err
+
+
+def _write(path: Path, data: bytes) -> None:
+    """``gapl.io.atomic_write_bytes`` under :func:`_writing`."""
+    from gapl.io import atomic_write_bytes
+
+    with _writing(path):
+        atomic_write_bytes(path, data)
+
+
+_STORAGE_FIX = ("free disk space or make the directory writable, or choose another out=; the files written before "
+                "(checkpoint.pt, history.json) are intact, so resume=true continues from the last checkpoint")
+
+
+def _os_reason(err: OSError) -> str:
+    import errno as _errno
+    import os
+
+    name = _errno.errorcode.get(err.errno, "") if err.errno else ""
+    text = err.strerror or (os.strerror(err.errno) if err.errno else str(err))
+    return f"{name}: {text}" if name else text
+
+
+def _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_times, resume_state=None, logger=None,
+                evaluate_curve=None):
+    import torch
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+    from tqdm.auto import tqdm
+
+    from gapl.decision.policy import make_actor_critic
+    from gapl.transforms import GRO_EFFECTS_KEY, LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY
+    from gapl.decision.utility import distiller_loss
+
+    p, d = cfg["ppo"], cfg["decision"]
+    uses_llm = evaluator is not None
+    env = collection.env
+    n_obs = env.observation_spec["observation"].shape[-2:]
+    torch.manual_seed(cfg["seed"])  # the same initial policy for every preset of a seed (fair ablations)
+    actor, critic = make_actor_critic(env.action_spec, p["seq_len"], n_obs[0], n_obs[1], d_model=p["d_model"],
+                                      mask_key=LLM_CANDIDATES_KEY if (d["mask_actions"] and uses_llm) else None)
+    with torch.no_grad():
+        probe = collection.probe()
+        actor(probe)
+        critic(probe)
+    loss_mod = ClipPPOLoss(actor, critic, clip_epsilon=p["clip"], entropy_coeff=p["entropy"],
+                           normalize_advantage=True, loss_critic_type="smooth_l1")
+    gae = GAE(gamma=p["gamma"], lmbda=p["lmbda"], value_network=critic, average_gae=False)
+    optim = torch.optim.Adam([{"params": loss_mod.parameters(), "lr": p["lr"]},
+                              {"params": distiller.parameters(), "lr": p["distiller_lr"]}])
+    state_path = out / "checkpoint.pt"
+    start_batch, frames_done, history, curve = 0, 0, [], []
+    if resume_state is not None:
+        state = resume_state
+        try:
+            loss_mod.load_state_dict(state["loss"])
+            if "actor" in state:
+                actor.load_state_dict(state["actor"])
+            distiller.load_state_dict(state["distiller"])
+            reward_norm.load_state_dict(state["reward_norm"])
+            optim.load_state_dict(state["optim"])
+            torch.set_rng_state(state["torch_rng"])
+        except (RuntimeError, KeyError, ValueError, TypeError) as err:
+            from gapl.runs import RESUME_FIX, DamagedFileError, error_reason
+
+            raise DamagedFileError(f"{state_path} does not fit this run's model ({error_reason(err)}): "
+                                   f"{RESUME_FIX}") from None
+        start_batch, frames_done, history = state["batch"], state["frames"], list(state["history"])
+        curve = list(state.get("curve", []))
+    # the pair on disk matches the checkpoint: history.json restored from it, log rows past it dropped
+    _write(out / "history.json", json.dumps(history, indent=1).encode())
+    from gapl.runs import truncate_csv_logs
+
+    if (out / "logs").is_dir():
+        truncate_csv_logs(out / "logs", frames_done)
+    if evaluate_curve is not None:  # curve.csv = the checkpoint's curve; the initial policy is point 0
+        from gapl.experiments.curves import curve_csv_bytes, curve_due
+
+        if frames_done == 0:
+            curve = [evaluate_curve(actor, 0, 0)]
+        _write(out / "curve.csv", curve_csv_bytes(curve))
+    remaining = p["total_frames"] - frames_done
+    if logger is None:
+        from gapl.loggers import RunLogger
+
+        logger = RunLogger(cfg.get("logger", "csv"), out)  # logs/ (CSV) + the chosen one (docs/logging.md)
+    t0 = time.time()
+    if remaining > 0:
+        collector = collection.collector(actor, p["frames_per_batch"], remaining)
+        bar = tqdm(total=p["total_frames"], initial=frames_done, unit="frame", desc=f"{cfg['preset']} {cfg['scenario']}",
+                   disable=not cfg["progress"], dynamic_ncols=True)
+        batch_idx = start_batch
+        import copy
+        import io
+
+        from gapl.llm.evaluator import LLMBudgetExceeded
+
+        # what collection changes besides the batch, as it was after the last finished batch (a budget stop saves it)
+        snap = {"reward_norm": copy.deepcopy(reward_norm.state_dict()), "torch_rng": torch.get_rng_state()}
+
+        def save_checkpoint():
+            buf = io.BytesIO()
+            torch.save({"loss": loss_mod.state_dict(), "actor": actor.state_dict(), "distiller": distiller.state_dict(),
+                        "reward_norm": snap["reward_norm"], "optim": optim.state_dict(), "torch_rng": snap["torch_rng"],
+                        "batch": batch_idx, "frames": frames_done, "config": cfg, "history": history,
+                        "llm_budget": evaluator.budget.state() if evaluator else None, "curve": curve}, buf)
+            _write(state_path, buf.getvalue())  # the history inside: a kill before the next line loses no row
+            _write(out / "history.json", json.dumps(history, indent=1).encode())
+
+        try:
+            for batch in collector:
+                batch = collection.postprocess(batch)  # multi_sync: reward stages, LLM counters
+                batch_idx += 1
+                frames_done += batch.numel()
+                with torch.no_grad():
+                    gae(batch)
+                flat = batch.reshape(-1)
+                stats_ppo, stats_dis = [], []
+                for _ in range(p["epochs"]):
+                    perm = torch.randperm(flat.shape[0])
+                    for i in range(0, flat.shape[0], p["minibatch"]):
+                        mb = flat[perm[i : i + p["minibatch"]]]
+                        terms = loss_mod(mb)
+                        l_ppo = terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]
+                        total = p["lambda_ppo"] * l_ppo
+                        if cfg["preset"] == "gapl":
+                            mask = mb[LLM_CANDIDATES_KEY] & mb[LLM_VALID_KEY].unsqueeze(-1)
+                            l_dis = distiller_loss(distiller, mb[LLM_EFFECTS_KEY], mb[GRO_EFFECTS_KEY], mask)
+                            total = total + p["lambda_dis"] * l_dis
+                            stats_dis.append(float(l_dis.detach()))
+                        optim.zero_grad()
+                        total.backward()
+                        torch.nn.utils.clip_grad_norm_(list(loss_mod.parameters()) + list(distiller.parameters()),
+                                                       p["max_grad_norm"])
+                        optim.step()
+                        stats_ppo.append(float(l_ppo.detach()))
+                shaped = _summary_of(batch, "episode_reward")
+                raw = _summary_of(batch, ("gapl", "episode_env_reward"))
+                crashed = batch["next", "crashed"][batch["next", "done"].squeeze(-1)]
+                row = {"batch": batch_idx, "frames": frames_done, "loss_ppo": sum(stats_ppo) / len(stats_ppo),
+                       "loss_distiller": sum(stats_dis) / len(stats_dis) if stats_dis else None,
+                       "episode_return_shaped": shaped.mean().item() if shaped is not None else None,
+                       "episode_return_env": (raw if raw is not None else shaped).mean().item() if shaped is not None else None,
+                       "episodes": int(batch["next", "done"].sum()), "crashes": int(crashed.sum()),
+                       "frames_per_s": frames_done / max(time.time() - t0, 1e-9) if start_batch == 0 else None}
+                history.append(row)
+                logger.log({**row, **_batch_metrics(row, evaluator)}, step=frames_done)
+                bar.update(batch.numel())
+                bar.set_postfix(ret_env=row["episode_return_env"], ret_shaped=row["episode_return_shaped"])
+                snap = {"reward_norm": copy.deepcopy(reward_norm.state_dict()), "torch_rng": torch.get_rng_state()}
+                point = evaluate_curve is not None and curve_due(frames_done, cfg["eval"]["every_frames"])
+                if point:  # evaluate the current deterministic policy (own env, training's RNG untouched)
+                    curve.append(evaluate_curve(actor, batch_idx, frames_done))
+                if batch_idx % cfg["checkpoint_every"] == 0 or frames_done >= p["total_frames"] or point:
+                    save_checkpoint()  # every curve row is in a checkpoint before it is in curve.csv
+                if point:
+                    _write(out / "curve.csv", curve_csv_bytes(curve))
+        except LLMBudgetExceeded as err:
+            bar.close()
+            collection.close()
+            save_checkpoint()  # the state after the last finished batch; the batch in collection is dropped
+            raise LLMBudgetExceeded(err.field, err.limit, err.calls, err.cost_usd, detail=(
+                f"Training stopped during batch {batch_idx + 1}; {state_path} holds batch {batch_idx} ({frames_done} "
+                f"frames): raise {err.field} and rerun with resume=true to continue (or add llm.on_budget=fallback "
+                "to go on with the grounder-only utility)")) from None
+        bar.close()
+        collection.close()
+    else:
+        collection.close()
+    stage_times["train_s"] = round(time.time() - t0, 1)
+    counters = evaluator.counters.as_dict() if evaluator else None
+    if evaluator:
+        evaluator.close()
+    return actor, distiller, reward_norm, history, counters
+
+
+def _batch_metrics(row: dict, evaluator) -> dict:
+    """The logged metrics of one batch beyond its history row (names: ``gapl.loggers.PPO_METRICS``)."""
+    out = {"collision_rate": row["crashes"] / row["episodes"] if row["episodes"] else None}
+    if evaluator is not None:
+        c = evaluator.counters.as_dict()  # cumulative over this process's training
+        out.update({"llm_calls_per_step": c["calls_per_step"], "llm_tokens_per_step": c["tokens_per_step"],
+                    "llm_cost_usd": evaluator.budget.state()["cost_usd"], "llm_cost_usd_per_step": c["cost_usd_per_step"],
+                    "llm_latency_s_per_step": c["latency_s_per_step"], "llm_fallbacks": c["fallbacks"],
+                    "llm_budget_fallbacks": c["budget_fallbacks"]})
+    return out
+
+
+def _driving(episodes: list[dict]) -> dict:
+    """:func:`gapl.evaluation.metrics.driving_summary` of :func:`stage_eval`'s episodes."""
+    from gapl.evaluation.metrics import driving_summary
+
+    return driving_summary(episodes)
+
+
+def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm, budget=None):
+    """The final evaluation: ``eval.episodes`` deterministic episodes of one env seeded with ``10_000 + seed``
+    (each episode continues that env's random stream)."""
+    if cfg["eval"]["episodes"] == 0:
+        return [], None
+    return evaluate_policy(cfg, ckpt, actor, distiller, reward_norm, episodes=cfg["eval"]["episodes"],
+                           seed=10_000 + cfg["seed"], budget=budget)
+
+
+def curve_point(cfg: dict, ckpt, actor, distiller, reward_norm, batch: int, frames: int, budget=None) -> dict:
+    """One learning-curve row (:func:`gapl.experiments.curves.curve_row`): the current deterministic policy on the
+    ``eval.curve_episodes`` fixed episodes (env seeds :func:`gapl.experiments.curves.curve_env_seeds`, disjoint from
+    training's), by the final evaluation's code. Training's random streams (torch, numpy, ``random``)
+    are restored afterwards, so a run trains the same policy with or without curve points."""
+    import random
+
+    import numpy as np
+    import torch
+
+    from gapl.experiments.curves import curve_env_seeds, curve_row
+
+    np_state, py_state = np.random.get_state(), random.getstate()
+    try:
+        with torch.random.fork_rng(devices=[]):
+            episodes, _ = evaluate_policy(cfg, ckpt, actor, distiller, reward_norm, budget=budget,
+                                          env_seeds=curve_env_seeds(cfg["eval"]["curve_episodes"]))
+    finally:
+        np.random.set_state(np_state)
+        random.setstate(py_state)
+    return curve_row(batch, frames, episodes)
+
+
+def evaluate_policy(cfg: dict, ckpt, actor, distiller, reward_norm, *, episodes: int | None = None,
+                    seed: int | None = None, env_seeds: list[int] | None = None, budget=None):
+    """``(episode records, LLM counters)`` of the deterministic ``actor`` on a fresh one-env stack of the
+    run's preset (``Nor(r_env)`` frozen): ``episodes`` episodes of an env seeded once with ``seed``, or
+    one episode per ``env_seeds`` entry, each reset with ``reset(seed=...)``."""
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+    from gapl.evaluation.metrics import driving_metrics, goal_reached, route_reference
+    from gapl.decision.pipeline import make_gapl_env_from_config
+
+    uses_llm = cfg["preset"] in ("gapl", "wo_sim")
+    evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"]), budget=budget) if uses_llm else None
+    env = make_gapl_env_from_config(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=1, seed=seed,
+                                    update_reward_norm=False)
+    env.eval()
+    resets = [{"seed": s} for s in env_seeds] if env_seeds is not None else [{}] * episodes
+    episodes = []
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        for reset_kwargs in resets:
+            td0 = env.reset(**reset_kwargs)
+            reference = route_reference(env, cfg["scenario"])  # the state right after this episode's reset
+            td = env.rollout(10_000, actor, break_when_any_done=True, auto_reset=False, tensordict=td0)
+            last = td[-1]["next"]
+            crashed = bool(last["crashed"].item())
+            trajectory = torch.cat([td0["ego_position"].reshape(1, 2), td["next", "ego_position"].reshape(-1, 2)])
+            episodes.append({
+                "steps": int(td.shape[0]), "crashed": crashed,
+                "return_shaped": float(last["episode_reward"].item()),
+                "return_env": float(last["gapl", "episode_env_reward"].item()) if ("gapl", "episode_env_reward")
+                in last.keys(True) else float(last["episode_reward"].item()),
+                # success, progress, speed, actions (gapl.evaluation.metrics.driving_metrics; docs/metrics.md)
+                **driving_metrics(cfg["scenario"], reference, trajectory.double().numpy(),
+                                  td["action"].reshape(-1).tolist(), crashed=crashed,
+                                  truncated=bool(last["truncated"].item()),
+                                  arrived=goal_reached(env, cfg["scenario"], reference)),
+            })
+    env.close()
+    counters = evaluator.counters.as_dict() if evaluator else None
+    if evaluator:
+        evaluator.close()
+    return episodes, counters
+
+
+MAX_NUM_ENVS = 64
+"""Upper bound of ``ppo.num_envs``: one process per env (``ParallelEnv``); more only thrashes a machine."""
+
+MAX_TOTAL_FRAMES = 1_000_000_000
+"""Upper bound of ``ppo.total_frames`` (1e9: years of collection at this pipeline's tens of frames per second)."""
+
+
+def validate(cfg: dict):
+    """Check every value of the config before any work; returns the ``LLMConfig``.
+
+    Each error names the field and the allowed values (``gapl.config.ConfigError``)."""
+    from gapl.config import ConfigError, check_choice, check_float, check_int
+    from gapl.grounder.train import TrainConfig
+    from gapl.llm.evaluator import LLMConfig
+    from gapl.decision.pipeline import PRESETS, preset_weights
+    from gapl.transforms import DistillerTransform
+    from gapl.decision.utility import UTILITY_BASELINES
+    from gapl.effects.warmup import WarmupConfig
+
+    check_choice("preset", cfg["preset"], PRESETS)
+    check_choice("resume", cfg["resume"], (True, False))
+    check_choice("progress", cfg["progress"], (True, False))
+    check_int("seed", cfg["seed"], min_value=0)
+    check_int("checkpoint_every", cfg["checkpoint_every"], min_value=1)
+    w = cfg["warmup"]
+    WarmupConfig(scenario=cfg["scenario"], samples=w["samples"], horizon=w["horizon"], num_rollouts=w["num_rollouts"],
+                 vehicles_count=cfg["env"]["vehicles_count"], env=dict(cfg["env"]["knobs"]), workers=w["workers"],
+                 seed=0, out=w["out"])
+    g = cfg["grounder"]
+    TrainConfig(lr=g["lr"], max_epochs=g["max_epochs"], patience=g["patience"])
+    d = cfg["decision"]
+    check_float("decision.alpha", d["alpha"], min_value=0.0, max_value=1.0)
+    check_choice("decision.utility_baseline", d["utility_baseline"], UTILITY_BASELINES)
+    check_choice("decision.env_reward_norm", d["env_reward_norm"], DistillerTransform.ENV_REWARD_NORMS)
+    for key in ("w_llm", "w_gro", "w_env"):
+        check_float(f"decision.{key}", d[key], min_value=0.0, max_value=1.0)
+    preset_weights(cfg["preset"], d["w_llm"], d["w_gro"], d["w_env"])
+    check_int("decision.top_n", d["top_n"], min_value=1, max_value=5)
+    check_choice("decision.mask_actions", d["mask_actions"], (True, False))
+    p = cfg["ppo"]
+    for key, lo in (("frames_per_batch", 1), ("epochs", 1), ("minibatch", 1), ("seq_len", 1), ("d_model", 8)):
+        check_int(f"ppo.{key}", p[key], min_value=lo)
+    check_int("ppo.num_envs", p["num_envs"], min_value=1, max_value=MAX_NUM_ENVS)
+    check_int("ppo.total_frames", p["total_frames"], min_value=1, max_value=MAX_TOTAL_FRAMES)
+    for key in ("gamma", "lmbda"):
+        check_float(f"ppo.{key}", p[key], min_value=0.0, max_value=1.0)
+    for key, hi in (("clip", 1.0), ("entropy", 10.0), ("lr", 1.0), ("distiller_lr", 1.0), ("lambda_ppo", 100.0),
+                    ("lambda_dis", 100.0), ("max_grad_norm", 1e6)):
+        check_float(f"ppo.{key}", p[key], min_value=0.0, max_value=hi)
+    if p["frames_per_batch"] % p["num_envs"]:
+        raise ConfigError(f"ppo.frames_per_batch={p['frames_per_batch']} must be a multiple of "
+                          f"ppo.num_envs={p['num_envs']}")
+    if p["d_model"] % 4:
+        raise ConfigError(f"ppo.d_model={p['d_model']} must be a multiple of 4 (the attention heads)")
+    check_int("eval.episodes", cfg["eval"]["episodes"], min_value=0)  # 0: no evaluation stage
+    from gapl.experiments.curves import check_curve_settings
+
+    check_curve_settings(cfg["eval"]["every_frames"], cfg["eval"]["curve_episodes"], p["frames_per_batch"])
+    _validate_collector(cfg)
+    check_choice("eval.video", cfg["eval"].get("video", False), (True, False))
+    check_int("eval.video_episodes", cfg["eval"].get("video_episodes", 1), min_value=1)
+    from gapl.loggers import check_logger
+
+    check_logger(cfg.get("logger", "csv"))  # a missing optional package stops here, before any work
+    llm_cfg = LLMConfig(**cfg["llm"])
+    if (llm_cfg.max_calls is not None or llm_cfg.max_cost_usd is not None) \
+            and (cfg.get("collector") or {}).get("kind", "single") != "single":
+        raise ConfigError("llm.max_calls / llm.max_cost_usd need collector.kind=single (the LLM budget is kept in "
+                          "the main process; worker processes would each have their own)")
+    return llm_cfg
+
+
+def _validate_collector(cfg: dict) -> None:
+    """``collector:`` (gapl.decision.pipeline.CollectorConfig), also against the LLM budget caps."""
+    from gapl.config import ConfigError, check_keys
+    from gapl.decision.pipeline import CollectorConfig
+
+    check_keys("collector", cfg["collector"], ("kind", "workers"))
+    col = CollectorConfig(**cfg["collector"])
+    llm = cfg["llm"]
+    caps = [k for k in ("max_calls", "max_cost_usd") if llm.get(k) is not None]
+    if col.kind == "multi_sync" and cfg["preset"] in ("gapl", "wo_sim") and caps:
+        raise ConfigError(f"llm.{caps[0]}={llm[caps[0]]!r} needs collector.kind=single: with collector.kind=multi_sync "
+                          "the LLM calls happen in the worker processes, where the run's budget is not enforced; "
+                          "allowed: collector.kind=single with a cap, or no cap (null)")
+
+
+STORAGE_ERRNOS = frozenset({"ENOSPC", "EDQUOT", "EROFS", "EACCES", "EPERM", "ENOTDIR", "EISDIR", "EEXIST", "EFBIG"})
+"""``OSError``s of the run directory that :func:`run` reports as ``ConfigError`` (full disk, read-only,
+no permission, a file in the way) instead of a traceback."""
+
+
+def lock_run_dir(out: Path):
+    """A held :class:`gapl.locks.DirLock` on the run directory ``out`` (created if missing).
+
+    Raises ``ConfigError``: another process runs in ``out`` (``LockedError``, naming it), ``out`` is
+    a file, or it cannot be created or written."""
+    import errno as _errno
+
+    from gapl.config import ConfigError
+    from gapl.locks import DirLock
+
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"out={str(out)!r} is a file, not a directory; choose a directory for the run")
+    try:
+        return DirLock(out, what="run directory (out=)").acquire()
+    except OSError as err:
+        if _errno.errorcode.get(err.errno) not in STORAGE_ERRNOS:
+            raise
+        raise ConfigError(f"out={str(out)!r} cannot be used as the run directory ({_os_reason(err)}"
+                          f"{': ' + str(err.filename) if err.filename else ''}); choose a writable directory") from None
+
+
+def run(cfg: dict) -> dict:
+    """The whole job in the run directory ``cfg["out"]``, locked for its duration (one run per ``out=``);
+    returns the summary. Every error a user can act on is a ``ConfigError`` (``error: ...``, exit 2)."""
+    import errno as _errno
+
+    from gapl.config import ConfigError
+    from gapl.io import remove_stale_temps
+
+    llm_cfg = validate(cfg)
+    if cfg["preset"] in ("gapl", "wo_sim"):  # the LLM cache and (hosted models) one request, before any work
+        from gapl.llm.evaluator import check_provider
+
+        check_provider(llm_cfg)
+    out = Path(cfg["out"])
+    lock = lock_run_dir(out)
+    try:
+        for name in ("checkpoint.pt", "history.json", "summary.json"):
+            remove_stale_temps(out / name)  # left by a kill during a write; no other writer while we hold the lock
+        return _run_locked(cfg, llm_cfg, out, load_resume_state(cfg, out))
+    except OSError as err:
+        if _errno.errorcode.get(err.errno) not in STORAGE_ERRNOS:
+            raise
+        where = f" {err.filename}" if err.filename else ""
+        raise ConfigError(f"cannot write{where} ({_os_reason(err)}): {_STORAGE_FIX}") from err
+    finally:
+        lock.release()
+
+
+def _run_locked(cfg: dict, llm_cfg, out: Path, resume_state: dict | None) -> dict:
+    import torch
+
+    from gapl.io import atomic_write_json
+
+    times = {}
+    t = time.time()
+    data, meta = stage_warmup(cfg)
+    times["warmup_s"] = round(time.time() - t, 1)
+    flat = torch.as_tensor(data["effects"].numpy()).reshape(-1, 4)
+    stats = (flat.mean(0), flat.std(0).clamp_min(1e-6))
+    t = time.time()
+    ckpt = stage_grounder(cfg, data, meta) if cfg["preset"] in ("gapl", "wo_llm") else None
+    times["grounder_s"] = round(time.time() - t, 1)
+    from gapl.llm.evaluator import LLMBudget
+    from gapl.loggers import RunLogger
+
+    spent = (resume_state or {}).get("llm_budget") or {}  # a resumed run counts what the runs before it spent
+    budget = LLMBudget.from_config(llm_cfg, spent_calls=spent.get("calls", 0), spent_cost_usd=spent.get("cost_usd", 0.0))
+    logger = RunLogger(cfg.get("logger", "csv"), out)  # logs/ (CSV) + the chosen one (docs/logging.md)
+    try:
+        actor, distiller, reward_norm, history, train_llm = stage_train(cfg, ckpt, stats, out, times, resume_state,
+                                                                        budget=budget, logger=logger)
+        t = time.time()
+        episodes, eval_llm = stage_eval(cfg, ckpt, actor, distiller, reward_norm, budget=budget)
+        n = len(episodes)
+        if n:
+            logger.log({"eval_success_rate": _driving(episodes)["success_rate"],
+                        "eval_collision_rate": sum(e["crashed"] for e in episodes) / n,
+                        "eval_return_env": sum(e["return_env"] for e in episodes) / n,
+                        "eval_return_shaped": sum(e["return_shaped"] for e in episodes) / n},
+                       step=history[-1]["frames"] if history else 0)
+        videos = []
+        if cfg["eval"].get("video", False):  # MP4 + GIF of the saved policy, effects panel (gapl.video)
+            from gapl.video import record_policy_videos
+
+            videos = record_policy_videos(out / "checkpoint.pt", out / "videos",
+                                          episodes=cfg["eval"].get("video_episodes", 1),
+                                          llm_config=llm_cfg if cfg["preset"] in ("gapl", "wo_sim") else None,
+                                          budget=budget)
+        times["eval_s"] = round(time.time() - t, 1)
+    finally:
+        logger.close()
+    summary = {
+        "scenario": cfg["scenario"], "preset": cfg["preset"], "seed": cfg["seed"],
+        "llm_backend": llm_cfg.backend if cfg["preset"] in ("gapl", "wo_sim") else None,
+        "frames": history[-1]["frames"] if history else 0,
+        "eval_episodes": n,
+        "collision_rate": sum(e["crashed"] for e in episodes) / n if n else None,
+        # success rate, progress, speed, action histogram (gapl.evaluation.metrics.driving_summary; docs/metrics.md)
+        "success_rate": _driving(episodes)["success_rate"] if n else None,
+        "eval_driving": _driving(episodes) if n else None,
+        "eval_return_env": sum(e["return_env"] for e in episodes) / n if n else None,
+        "eval_return_shaped": sum(e["return_shaped"] for e in episodes) / n if n else None,
+        "llm_calls_per_step_train": train_llm["calls_per_step"] if train_llm else 0.0,
+        "llm_cache_hit_rate_train": train_llm["cache_hit_rate"] if train_llm else None,
+        "llm_fallbacks_train": train_llm["fallbacks"] if train_llm else None,
+        # tokens, cost and call latency per step (cost: litellm's accounting, 0 for the offline backends)
+        "llm_tokens_per_step_train": train_llm["tokens_per_step"] if train_llm else 0.0,
+        "llm_cost_usd_train": train_llm["cost_usd"] if train_llm else 0.0,
+        "llm_latency_s_per_step_train": train_llm["latency_s_per_step"] if train_llm else 0.0,
+        "llm_budget": {"max_calls": llm_cfg.max_calls, "max_cost_usd": llm_cfg.max_cost_usd,
+                       "on_budget": llm_cfg.on_budget, **budget.state()},
+        "videos": videos,
+        "stage_seconds": times,
+        "last_batch": history[-1] if history else None,
+    }
+    with _writing(out / "summary.json"):
+        atomic_write_json(out / "summary.json", {**summary, "episodes": episodes, "llm_train": train_llm,
+                                                 "llm_eval": eval_llm})
+    return summary

@@ -1,0 +1,330 @@
+"""Evaluate any planner: ``python recipes/evaluate.py planner=saycan scenario=merge episodes=10 seeds=[0,1,2]``.
+
+Config: ``recipes/config/evaluate.yaml``; planners: :mod:`gapl.evaluation.planners` (``docs/baselines.md``);
+metrics: :mod:`gapl.evaluation.metrics` (``docs/metrics.md``).
+
+Every (seed, episode) pair has a fixed env seed and planner seed, so a run is reproducible whatever
+the number of workers. Episodes are spread over ``workers`` processes (each builds its own env and
+planner); a planner with memory across episodes (Reflexion) runs each seed's episodes in order in
+one process. Actions are deterministic (trained policies: argmax). Writes, atomically:
+
+* ``<out>/episodes.jsonl``: one :class:`gapl.evaluation.metrics.EpisodeRecord` per line, sorted by (seed,
+  episode), rewritten as results arrive;
+* ``<out>/summary.json``: means and stds (:func:`gapl.evaluation.metrics.summarize`), the planner's
+  provenance (LLM backend, checkpoints) and the config;
+
+and prints a table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+
+
+TOP_KEYS = ("planner", "scenario", "episodes", "seeds", "workers", "max_steps", "checkpoint", "grounder", "env",
+            "planner_options", "llm", "out", "progress", "shaped_from", "video", "video_episodes", "video_fps")
+
+
+def episode_seeds(seed: int, episode: int) -> tuple[int, int]:
+    """``(env seed, planner seed)`` of one (seed, episode) pair: independent of the planner and the worker."""
+    import numpy as np
+
+    env_seed, planner_seed = np.random.SeedSequence([int(seed), int(episode)]).generate_state(2)
+    return int(env_seed), int(planner_seed)
+
+
+def checkpoint_for(cfg: dict, seed: int, key: str = "checkpoint") -> str | None:
+    """``cfg[key]`` (``checkpoint`` or ``shaped_from``) with ``{seed}`` replaced by ``seed``."""
+    ckpt = cfg.get(key)
+    return ckpt.replace("{seed}", str(seed)) if isinstance(ckpt, str) else ckpt
+
+
+def validate(cfg: dict) -> None:
+    """Fail before any work, naming the field and the allowed values."""
+    from gapl.config import ConfigError, check_choice, check_int, check_keys
+    from gapl.envs import SCENARIOS, scenario_config
+    from gapl.llm.evaluator import LLMConfig
+    from gapl.evaluation.planners import NEEDS_CHECKPOINT, NEEDS_GROUNDER, PLANNERS, PlannerOptions
+    from gapl.runs import EVAL_FIX, load_run_checkpoint
+
+    check_keys("config", cfg, TOP_KEYS)
+    check_choice("planner", cfg["planner"], PLANNERS)
+    check_choice("scenario", cfg["scenario"], SCENARIOS)
+    check_int("episodes", cfg["episodes"], min_value=1, max_value=100_000)
+    seeds = cfg["seeds"]
+    if not isinstance(seeds, list) or not seeds:
+        raise ConfigError(f"seeds={seeds!r} must be a non-empty list of integers, e.g. seeds=[0,1,2]")
+    for s in seeds:
+        check_int("seeds[]", s, min_value=0)
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"seeds={seeds!r} has duplicates")
+    check_int("workers", cfg["workers"], min_value=1, max_value=64)
+    if cfg["max_steps"] is not None:
+        check_int("max_steps", cfg["max_steps"], min_value=1)
+    check_choice("progress", cfg["progress"], (True, False))
+    check_choice("video", cfg.get("video", False), (True, False))
+    check_int("video_episodes", cfg.get("video_episodes", 1), min_value=1)
+    check_int("video_fps", cfg.get("video_fps", 4), min_value=1, max_value=60)
+    check_keys("env", cfg["env"], ("vehicles_count", "knobs"))
+    scenario_config(cfg["scenario"], vehicles_count=cfg["env"]["vehicles_count"], **dict(cfg["env"]["knobs"]))
+    PlannerOptions(**cfg["planner_options"])
+    llm = LLMConfig(**cfg["llm"])
+    if (llm.max_calls is not None or llm.max_cost_usd is not None) and cfg["workers"] > 1:
+        raise ConfigError(f"llm.max_calls / llm.max_cost_usd need workers=1 (each of workers={cfg['workers']} "
+                          "processes would have a budget of its own)")
+    if cfg.get("shaped_from") is not None:
+        for s in seeds:
+            path = checkpoint_for(cfg, s, "shaped_from")
+            if not isinstance(path, str) or not os.path.isfile(path):
+                raise FileNotFoundError(f"shaped_from={path!r} (seed {s}) does not exist; it must be a "
+                                        "recipes/gapl_ppo.py checkpoint.pt of a preset with a shaped reward")
+            load_run_checkpoint(path, fix=EVAL_FIX)  # a damaged file fails here, before any episode
+    if cfg["planner"] in NEEDS_CHECKPOINT:
+        if not cfg["checkpoint"]:
+            raise ConfigError(f"planner={cfg['planner']!r} needs checkpoint=<recipes/gapl_ppo.py checkpoint.pt>")
+        for s in seeds:
+            if not os.path.isfile(checkpoint_for(cfg, s)):
+                raise FileNotFoundError(f"checkpoint={checkpoint_for(cfg, s)!r} (seed {s}) does not exist")
+            load_run_checkpoint(checkpoint_for(cfg, s), fix=EVAL_FIX)
+    if cfg["planner"] in NEEDS_GROUNDER and not (cfg["grounder"] and os.path.isfile(cfg["grounder"])):
+        raise FileNotFoundError(f"planner={cfg['planner']!r} needs grounder=<grounder.pt>; {cfg['grounder']!r} "
+                                "does not exist (recipes/gapl_ppo.py or recipes/train_grounder.py make one)")
+
+
+# ------------------------------------------------------------------------------------ worker side
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker() -> None:
+    os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
+    warnings.filterwarnings("ignore")
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def build(cfg: dict, seed: int):
+    """The env and planner of one seed (cached per process: one per checkpoint)."""
+    from gapl.envs import make_gym_env
+    from gapl.llm.evaluator import LLMConfig
+    from gapl.evaluation.planners import PlannerOptions, make_planner
+
+    ckpt = checkpoint_for(cfg, seed)
+    key = ckpt or ""
+    if key not in _WORKER:
+        e = cfg["env"]
+        env = make_gym_env(cfg["scenario"], vehicles_count=e["vehicles_count"], **dict(e["knobs"]))
+        planner = make_planner(cfg["planner"], scenario=cfg["scenario"], vehicles_count=e["vehicles_count"],
+                               env_knobs=dict(e["knobs"]), options=PlannerOptions(**cfg["planner_options"]),
+                               llm_config=LLMConfig(**cfg["llm"]), grounder=cfg["grounder"], checkpoint=ckpt)
+        if cfg.get("video", False):
+            from gapl.video import enable_rendering
+
+            enable_rendering(env)  # rgb_array, offscreen: rendered only for the episodes that get a video
+        _WORKER[key] = (env, planner)
+    return _WORKER[key]
+
+
+def scorer_for(cfg: dict, seed: int):
+    """The :class:`gapl.evaluation.shaped_return.ShapedReturnScorer` of ``shaped_from`` for ``seed`` (one per process), or None."""
+    from gapl.evaluation.shaped_return import ShapedReturnScorer
+
+    path = checkpoint_for(cfg, seed, "shaped_from")
+    if path is None:
+        return None
+    key = ("shaped", path)
+    if key not in _WORKER:
+        scorer = ShapedReturnScorer(path)
+        if scorer.scenario != cfg["scenario"]:
+            from gapl.config import ConfigError
+
+            raise ConfigError(f"shaped_from={path!r} was trained on scenario={scorer.scenario!r}, not {cfg['scenario']!r}")
+        _WORKER[key] = scorer
+    return _WORKER[key]
+
+
+def run_episode(cfg: dict, env, planner, seed: int, episode: int):
+    from gapl.evaluation.metrics import EpisodeTracker, goal_reached, route_reference
+
+    env_seed, planner_seed = episode_seeds(seed, episode)
+    obs, info = env.reset(seed=env_seed)
+    planner.reset(env, planner_seed)
+    reference = route_reference(env, cfg["scenario"])
+    tracker = EpisodeTracker(reference, info)
+    calls0, prompts0 = planner.llm_counts()
+    llm0 = _llm_spent(planner)
+    recorder = video_recorder(cfg, env, planner, seed, episode)
+    limit = cfg["max_steps"] or 10**9
+    truncated = False
+    while True:
+        if recorder is not None:
+            recorder.before_decision()
+        t0 = time.perf_counter()
+        action = planner.act(env, obs, info)
+        dt = time.perf_counter() - t0
+        if recorder is not None:  # the state of this decision, its effects and the action (after the timing)
+            recorder.decision(obs, info, action)
+        obs, reward, terminated, truncated, info = env.step(action)
+        tracker.step(action, reward, info, decision_s=dt)
+        if terminated or truncated:
+            break
+        if len(tracker.rewards) >= limit:
+            truncated = True
+            break
+    calls, prompts = planner.llm_counts()
+    record = tracker.finish(planner=cfg["planner"], scenario=cfg["scenario"], seed=seed, episode=episode,
+                            env_seed=env_seed, truncated=truncated, llm_calls=calls - calls0,
+                            llm_prompts=prompts - prompts0, arrived=goal_reached(env, cfg["scenario"], reference))
+    record.extra.update({k: v - llm0[k] for k, v in _llm_spent(planner).items()})
+    if recorder is not None:
+        record.extra["video"] = recorder.finish(info)
+    planner.on_episode_end(record)
+    scorer = scorer_for(cfg, seed)
+    if scorer is not None:  # after the episode: the replay never touches the evaluated env or planner
+        record.shaped_return = scorer.score(record.env_seed, record.actions, record.trajectory)
+        record.extra["shaped_from"] = scorer.checkpoint
+    return record
+
+
+def _llm_spent(planner) -> dict[str, float]:
+    """Cumulative LLM tokens, cost [USD] and call latency [s] of ``planner`` (zeros without an LLM)."""
+    c = planner.llm.evaluator.counters if planner.llm is not None else None
+    if c is None:
+        return {"llm_tokens": 0, "llm_cost_usd": 0.0, "llm_latency_s": 0.0}
+    return {"llm_tokens": c.prompt_tokens + c.completion_tokens, "llm_cost_usd": c.cost_usd,
+            "llm_latency_s": c.latency_s}
+
+
+def video_recorder(cfg: dict, env, planner, seed: int, episode: int):
+    """A :class:`gapl.video.EpisodeRecorder` writing ``<out>/videos/s<seed>-e<episode>.mp4`` (and .gif)
+    when ``video=true`` and ``episode < video_episodes``, else None."""
+    if not cfg.get("video", False) or episode >= cfg.get("video_episodes", 1):
+        return None
+    from gapl.llm.evaluator import LLMConfig
+    from gapl.video import EpisodeRecorder, probe_for
+
+    key = ("probe", checkpoint_for(cfg, seed) or "")
+    if key not in _WORKER:  # effects for the panel of a trained policy (the others expose their own)
+        e = cfg["env"]
+        _WORKER[key] = probe_for(planner, cfg["scenario"], llm_config=LLMConfig(**cfg["llm"]),
+                                 vehicles_count=e["vehicles_count"], env_knobs=dict(e["knobs"]))
+    return EpisodeRecorder(env, planner, Path(cfg["out"]) / "videos" / f"s{seed}-e{episode}", probe=_WORKER[key],
+                           fps=cfg.get("video_fps", 4))
+
+
+def run_unit(cfg: dict, seed: int, episodes: list[int]) -> list[dict]:
+    """Episodes of one seed, in order, in this process."""
+    env, planner = build(cfg, seed)
+    return [run_episode(cfg, env, planner, seed, ep).to_json() for ep in episodes]
+
+
+# ------------------------------------------------------------------------------------ driver side
+
+SUMMARY_ROWS = (("collision rate", "crashed"), ("success rate", "success"), ("progress [m]", "progress"),
+                ("mean speed [m/s]", "mean_speed"), ("action entropy [bits]", "action_entropy"),
+                ("ADE [m]", "ade"), ("FDE [m]", "fde"), ("env return", "env_return"),
+                ("shaped return", "shaped_return"), ("energy", "energy"), ("comfort (discomfort)", "comfort"),
+                ("steps", "steps"), ("decision [ms/step]", "decision_ms"), ("LLM calls/step", "llm_calls_per_step"),
+                ("LLM prompts/step", "llm_prompts_per_step"))
+
+
+def format_table(summary: dict) -> str:
+    """The summary as text: mean ± std and the 95 % interval (Wilson for the rates, t otherwise) per metric,
+    then the pooled action histogram."""
+    from gapl.evaluation.metrics import format_histogram
+
+    def cell(v):
+        if v.get("mean") is None:
+            return "n/a"
+        return f"{v['mean']:.3f} ± {v['std']:.3f}"
+
+    def ci(where, key):
+        c = summary.get("ci95", {}).get(where, {}).get(key)
+        return "n/a" if c is None else f"[{c[0]:.3f}, {c[1]:.3f}]"
+
+    head = (f"{summary['planner']} on {summary['scenario']}: {summary['n_episodes']} episodes, "
+            f"seeds {summary['seeds']}, LLM backend: {summary['provenance'].get('llm_backend')}")
+    lines = [head, f"| {'metric':<22} | {'over episodes':>20} | {'95 % CI':>20} | {'over seed means':>20} |",
+             f"|{'-' * 24}|{'-' * 22}|{'-' * 22}|{'-' * 22}|"]
+    for label, key in SUMMARY_ROWS:
+        lines.append(f"| {label:<22} | {cell(summary['episodes'].get(key, {})):>20} | {ci('episodes', key):>20} | "
+                     f"{cell(summary['across_seeds'].get(key, {})):>20} |")
+    lines.append(f"actions (pooled over episodes): {format_histogram(summary.get('actions'), top=5)}")
+    return "\n".join(lines)
+
+
+def _write_episodes(path: Path, records: list[dict]) -> None:
+    from gapl.io import atomic_write_bytes
+
+    rows = sorted(records, key=lambda r: (r["seed"], r["episode"]))
+    atomic_write_bytes(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows).encode())
+
+
+def run(cfg: dict) -> dict:
+    from tqdm.auto import tqdm
+
+    from gapl.io import atomic_write_json, package_versions
+    from gapl.evaluation.metrics import summarize
+    from gapl.evaluation.planners import PLANNER_CLASSES, PLANNERS
+
+    validate(cfg)
+    from gapl.evaluation.planners import PLANNER_CATEGORIES
+
+    if PLANNER_CATEGORIES[cfg["planner"]] != "classical":  # may ask the LLM: a hosted one gets one request first
+        from gapl.llm.evaluator import LLMConfig, check_provider
+
+        check_provider(LLMConfig(**cfg["llm"]), cache=False)
+    out = Path(cfg["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    memory = PLANNER_CLASSES[cfg["planner"]].episodic_memory
+    episodes = list(range(cfg["episodes"]))
+    units = [(s, episodes) for s in cfg["seeds"]] if memory else [(s, [e]) for s in cfg["seeds"] for e in episodes]
+    workers = min(cfg["workers"], len(units))
+    records: list[dict] = []
+    t0 = time.time()
+    bar = tqdm(total=len(cfg["seeds"]) * cfg["episodes"], unit="episode", desc=f"{cfg['planner']} {cfg['scenario']}",
+               disable=not cfg["progress"], dynamic_ncols=True)
+    if workers == 1:
+        _init_worker()
+        for seed, eps in units:
+            records += run_unit(cfg, seed, eps)
+            _write_episodes(out / "episodes.jsonl", records)
+            bar.update(len(eps))
+        provenance = build(cfg, cfg["seeds"][0])[1].describe()
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
+            futures = {pool.submit(run_unit, cfg, seed, eps): (seed, eps) for seed, eps in units}
+            for fut in cf.as_completed(futures):
+                records += fut.result()
+                _write_episodes(out / "episodes.jsonl", records)
+                bar.update(len(futures[fut][1]))
+            provenance = pool.submit(_describe, cfg).result()
+    bar.close()
+    summary = summarize(records)
+    summary["provenance"] = provenance
+    steps = sum(r["steps"] for r in records) or 1
+    spent = {k: sum(r["extra"].get(k, 0) for r in records) for k in ("llm_tokens", "llm_cost_usd", "llm_latency_s")}
+    summary["llm"] = {"calls": round(sum(r["llm_calls_per_step"] * r["steps"] for r in records)), **spent,
+                      "tokens_per_step": spent["llm_tokens"] / steps, "cost_usd_per_step": spent["llm_cost_usd"] / steps,
+                      "latency_s_per_step": spent["llm_latency_s"] / steps}
+    summary["videos"] = [r["extra"]["video"] for r in sorted(records, key=lambda r: (r["seed"], r["episode"]))
+                         if "video" in r["extra"]]
+    summary["wall_s"] = round(time.time() - t0, 1)
+    summary["workers"] = workers
+    atomic_write_json(out / "summary.json", {**summary, "config": cfg, "versions": package_versions(),
+                                             "planners_available": list(PLANNERS)})
+    return summary
+
+
+def _describe(cfg: dict) -> dict:
+    return build(cfg, cfg["seeds"][0])[1].describe()
