@@ -2,8 +2,6 @@
 known answers, the inline / post-hoc round trip, a frozen reward normalisation, replay checks, errors."""
 
 import copy
-import importlib
-import importlib.util
 import json
 import subprocess
 import sys
@@ -15,21 +13,13 @@ import torch
 
 from gapl.config import ConfigError
 from gapl.envs import FEATURES, make_gym_env
+from gapl.evaluation import evaluate
+from gapl.evaluation import shaped_return
 from gapl.evaluation.shaped_return import ReplayMismatch, ShapedReturnScorer
 
 ROOT = Path(__file__).resolve().parents[1]
 N = 5
 SCENARIO = "merge"
-
-
-def _recipe(name):
-    moved = {"gapl_ppo": "gapl.decision.train", "evaluate": "gapl.evaluation.evaluate"}  # recipes are thin
-    if name in moved:
-        return importlib.import_module(moved[name])
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def save_run(root: Path, name: str, *, preset="gapl", weights=(0.3, 0.6, 0.1), alpha=0.9, baseline="actions",
@@ -72,7 +62,7 @@ def runs(tmp_path_factory):
 @pytest.fixture(scope="module")
 def evaluated(runs):
     """IDM/MOBIL episodes (2 seeds x 2 episodes, <= 5 steps) scored inline under the default-weight run."""
-    ev = _recipe("evaluate")
+    ev = evaluate
     out = runs["root"] / "eval"
     cfg = {"planner": "idm_mobil", "scenario": SCENARIO, "episodes": 2, "seeds": [0, 1], "workers": 1,
            "max_steps": 5, "checkpoint": None, "grounder": None, "env": {"vehicles_count": N, "knobs": {}},
@@ -128,8 +118,8 @@ def test_inline_and_post_hoc_scores_agree_and_the_normalisation_stays_frozen(run
     records, out = evaluated
     assert all(r["shaped_return"] is not None and r["extra"]["shaped_from"] == str(runs["gapl"]) for r in records)
     assert any(abs(r["shaped_return"] - r["env_return"]) > 1e-3 for r in records)  # not the env return
-    summary = _recipe("shaped_return").run({"episodes": str(out / "episodes.jsonl"), "checkpoint": str(runs["gapl"]),
-                                            "out": str(out / "post"), "tolerance": 0.01, "progress": False})
+    summary = shaped_return.run({"episodes": str(out / "episodes.jsonl"), "checkpoint": str(runs["gapl"]),
+                                "out": str(out / "post"), "tolerance": 0.01, "progress": False})
     post = [json.loads(line) for line in (out / "post" / "episodes.jsonl").read_text().splitlines()]
     assert [r["shaped_return"] for r in post] == pytest.approx([r["shaped_return"] for r in records], abs=1e-6)
     assert summary["steps_replayed"] == sum(r["steps"] for r in records)
@@ -187,3 +177,8 @@ def test_recipe_errors_name_the_field(runs, evaluated, tmp_path):
     res = subprocess.run([*base, f"episodes={out / 'episodes.jsonl'}", f"checkpoint={runs['gapl']}", "tolerance=0"],
                          cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 2 and "tolerance" in res.stderr
+    res = subprocess.run([*base, f"episodes={out / 'episodes.jsonl'}", f"checkpoint={runs['gapl']}"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.startswith("idm_mobil on merge: 4 episodes, shaped return ") and "steps replayed" in res.stdout
+    assert (tmp_path / "o" / "episodes.jsonl").is_file() and (tmp_path / "o" / "summary.json").is_file()

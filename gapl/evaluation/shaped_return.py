@@ -16,12 +16,15 @@ defined **relative to one GAPL training run** (``recipes/gapl_ppo.py``'s ``check
    silently different number;
 4. the shaped return is the sum of the stack's ``reward`` (= the shaped reward) over the steps.
 
-Used by ``recipes/evaluate.py shaped_from=<checkpoint.pt>`` and ``recipes/paper_tables.py``
-(Table 1's shaped-return column). Definition and caveats: ``docs/metrics.md``.
+:func:`run` scores a whole ``episodes.jsonl`` (``recipes/shaped_return.py`` is its command line and
+``recipes/paper_tables.py`` calls it for Table 1's shaped-return column); ``recipes/evaluate.py
+shaped_from=<checkpoint.pt>`` scores while evaluating. Definition and caveats: ``docs/metrics.md``.
 """
 
 from __future__ import annotations
 
+import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -143,3 +146,91 @@ class ShapedReturnScorer:
             self.env.close()
         if self.evaluator is not None:
             self.evaluator.close()
+
+
+TOP_KEYS = ("episodes", "checkpoint", "out", "tolerance", "progress")
+"""The keys of :func:`run`'s config (``recipes/config/shaped_return.yaml``)."""
+
+
+def validate(cfg: dict[str, Any]) -> None:
+    """Checks :func:`run`'s config before any work (:class:`~gapl.config.ConfigError` / ``FileNotFoundError``)."""
+    from gapl.config import ConfigError, check_choice, check_float, check_keys
+
+    check_keys("config", cfg, TOP_KEYS)
+    if not isinstance(cfg["episodes"], str) or not Path(cfg["episodes"]).is_file():
+        raise FileNotFoundError(f"episodes={cfg['episodes']!r} does not exist (an episodes.jsonl of recipes/evaluate.py)")
+    if not isinstance(cfg["checkpoint"], str) or not cfg["checkpoint"]:
+        raise ConfigError(f"checkpoint={cfg['checkpoint']!r} must be a recipes/gapl_ppo.py checkpoint.pt path")
+    check_float("tolerance", cfg["tolerance"], min_value=0.0, max_value=100.0, min_inclusive=False)
+    check_choice("progress", cfg["progress"], (True, False))
+
+
+def load_records(path: str | Path) -> list[dict[str, Any]]:
+    """The episode records of an ``episodes.jsonl`` (``ValueError`` for a file that is not one)."""
+    rows = []
+    for i, line in enumerate(Path(path).read_text().splitlines()):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{path}: line {i + 1} is not JSON ({err})") from None
+    if not rows:
+        raise ValueError(f"{path} holds no episode records")
+    for key in ("seed", "env_seed", "actions", "scenario"):
+        if key not in rows[0]:
+            raise ValueError(f"{path}: records have no {key!r} field (not an episodes.jsonl of recipes/evaluate.py)")
+    return rows
+
+
+def run(cfg: dict[str, Any]) -> dict[str, Any]:
+    """Scores every episode of ``cfg["episodes"]`` under the run ``cfg["checkpoint"]`` and returns the summary.
+
+    ``cfg`` has the keys :data:`TOP_KEYS` (``recipes/config/shaped_return.yaml``); ``"{seed}"`` in the
+    checkpoint path is replaced by each episode's evaluation seed. Writes, atomically,
+    ``<out>/episodes.jsonl`` (the records with ``shaped_return`` filled in) and ``<out>/summary.json``
+    (:func:`gapl.evaluation.metrics.summarize` + the scorers' provenance, ``wall_s``, ``steps_replayed``).
+    """
+    from tqdm.auto import tqdm
+
+    from gapl.evaluation.metrics import summarize
+    from gapl.io import atomic_write_bytes, atomic_write_json, package_versions
+
+    validate(cfg)
+    records = load_records(cfg["episodes"])
+    out = Path(cfg["out"]) if cfg["out"] else Path(cfg["episodes"]).parent / "shaped"
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {int(r["seed"]): cfg["checkpoint"].replace("{seed}", str(int(r["seed"]))) for r in records}
+    for seed, path in paths.items():
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"checkpoint={path!r} (seed {seed}) does not exist")
+    t0 = time.time()
+    scorers: dict[str, ShapedReturnScorer] = {}
+    steps = 0
+    try:
+        for r in tqdm(records, unit="episode", desc="shaped return", disable=not cfg["progress"], dynamic_ncols=True):
+            path = paths[int(r["seed"])]
+            if path not in scorers:
+                scorers[path] = ShapedReturnScorer(path, tolerance=cfg["tolerance"])
+            r["shaped_return"] = scorers[path].score_record(r)
+            r.setdefault("extra", {})["shaped_from"] = path
+            steps += len(r["actions"])
+        provenance = {p: s.describe() for p, s in scorers.items()}
+    finally:
+        for s in scorers.values():
+            s.close()
+    rows = sorted(records, key=lambda r: (r["seed"], r["episode"]))
+    atomic_write_bytes(out / "episodes.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows).encode())
+    summary = summarize(rows)
+    summary["provenance"] = {"shaped_from": provenance, "recorded_by": records[0].get("planner")}
+    summary["wall_s"] = round(time.time() - t0, 1)
+    summary["steps_replayed"] = steps
+    atomic_write_json(out / "summary.json", {**summary, "config": cfg, "versions": package_versions()})
+    return summary
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The one-line report of :func:`run`'s summary that ``recipes/shaped_return.py`` prints."""
+    s = summary["across_seeds"]["shaped_return"]
+    return (f"{summary['planner']} on {summary['scenario']}: {summary['n_episodes']} episodes, shaped return "
+            f"{s['mean']:.3f} ± {s['std']:.3f} over seeds {summary['seeds']} ({summary['steps_replayed']} steps "
+            f"replayed in {summary['wall_s']} s)")
