@@ -8,8 +8,6 @@ with ``GAPL_FAULT_REPORT=<file>`` the totals of the session are written there as
 from __future__ import annotations
 
 import collections
-import importlib
-import importlib.util
 import json
 import math
 import os
@@ -32,16 +30,10 @@ from fake_openai import FakeOpenAI
 from fault_counts import count
 from gapl.actions import ACTION_NAMES, PAPER_ACTION_NAMES, action_index
 from gapl.config import ConfigError
+from gapl.decision import train as decision_train
+from gapl.grounder import train as grounder_train
 
 ROOT = Path(__file__).resolve().parents[1]
-def load_recipe(name: str):
-    moved = {"gapl_ppo": "gapl.decision.train", "evaluate": "gapl.evaluation.evaluate"}  # recipes are thin
-    if name in moved:
-        return importlib.import_module(moved[name])
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def tiny_grounder_checkpoint(path: Path, n_vehicles: int = 5) -> Path:
@@ -393,7 +385,7 @@ def test_kill9_during_grounder_training_then_resume(tiny_warmup, tmp_path):
     assert meta["epochs_run"] == cfg["train"]["max_epochs"]
     # bit for bit the model of an uninterrupted run (all RNG streams are in the training state)
     ref_out = tmp_path / "ref"
-    load_recipe("train_grounder").run(grounder_cfg(tiny_warmup, ref_out))
+    grounder_train.run(grounder_cfg(tiny_warmup, ref_out))
     ref, ref_meta = load_grounder(ref_out / "grounder.pt")
     for (name, a), b in zip(model.state_dict().items(), ref.state_dict().values()):
         assert torch.equal(a, b), f"{name} differs from the uninterrupted run"
@@ -405,15 +397,14 @@ def test_kill9_during_grounder_training_then_resume(tiny_warmup, tmp_path):
 def test_grounder_resume_refuses_other_data_or_config(tiny_warmup, tmp_path):
     from gapl.effects.warmup import load_warmup
 
-    recipe = load_recipe("train_grounder")
     cfg = grounder_cfg(tiny_warmup, tmp_path / "g", max_epochs=3, patience=3)
-    recipe.run(cfg)
+    grounder_train.run(cfg)
     with pytest.raises(ConfigError, match="resume: the grounder training state .* was written for other data or "
                                           "another model/train config"):
-        recipe.run(dict(cfg, resume=True, train=dict(cfg["train"], lr=5e-4)))
+        grounder_train.run(dict(cfg, resume=True, train=dict(cfg["train"], lr=5e-4)))
     # resume of a finished run is a no-op that gives the same checkpoint
     before = (tmp_path / "g" / "train_state.pt").read_bytes()
-    prov = recipe.run(dict(cfg, resume=True))
+    prov = grounder_train.run(dict(cfg, resume=True))
     assert prov["epochs_run"] == 3 and (tmp_path / "g" / "train_state.pt").read_bytes() == before
     assert load_warmup(tiny_warmup)[0].batch_size == (20,)
 
@@ -559,7 +550,7 @@ def test_train_grounder_config_errors_name_field_and_allowed_values(tmp_path, ch
     for key, value in change.items():
         cfg[key] = dict(cfg[key], **value) if isinstance(value, dict) and key in ("model", "train") else value
     with pytest.raises(ConfigError, match=match):
-        load_recipe("train_grounder").run(cfg)  # validated before the (missing) data is read
+        grounder_train.run(cfg)  # validated before the (missing) data is read
     assert not (tmp_path / "out").exists()
 
 
@@ -585,11 +576,6 @@ def test_warmup_config_errors_name_field_and_allowed_values(tmp_path, kwargs, ma
     with pytest.raises(ConfigError, match=match):
         WarmupConfig(out=str(tmp_path / "w"), **kwargs)
     assert not (tmp_path / "w").exists()
-
-
-@pytest.fixture(scope="module")
-def gapl_ppo_recipe():
-    return load_recipe("gapl_ppo")
 
 
 def compose_gapl_ppo(tmp_path: Path, *overrides: str) -> dict:
@@ -623,10 +609,10 @@ def compose_gapl_ppo(tmp_path: Path, *overrides: str) -> dict:
     ("decision.utility_baseline=zero", r"utility_baseline='zero' is not allowed; allowed values: \['actions', 'none'\]"),
     ("grounder.lr=0", r"lr=0.0 is out of range"),
 ])
-def test_gapl_ppo_config_errors_before_any_work(gapl_ppo_recipe, tmp_path, override, match):
+def test_gapl_ppo_config_errors_before_any_work(tmp_path, override, match):
     cfg = compose_gapl_ppo(tmp_path, override)
     with pytest.raises(ConfigError, match=match):
-        gapl_ppo_recipe.run(cfg)
+        decision_train.run(cfg)
     assert not (tmp_path / "wu").exists() and not (tmp_path / "g").exists()
 
 

@@ -9,8 +9,6 @@ with ``GAPL_FAULT_REPORT=<file>`` the totals are added to that JSON file (as tes
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 import json
 import logging
 import os
@@ -28,20 +26,14 @@ import pytest
 import torch
 
 from fault_counts import count
+from gapl.decision import train as decision_train
+from gapl.grounder import train as grounder_train
 from gapl.locks import DirLock, LockedError
 from gapl.effects.warmup import WarmupConfig, WarmupDataError, chunk_path, generate_warmup, load_warmup
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(scenario="merge", horizon=2, vehicles_count=5, max_episode_steps=4, seed=5, workers=1)
 SAMPLES = 50  # 10 states: 3 episodes of at most 4 steps
-def load_recipe(name: str):
-    moved = {"gapl_ppo": "gapl.decision.train", "evaluate": "gapl.evaluation.evaluate"}  # recipes are thin
-    if name in moved:
-        return importlib.import_module(moved[name])
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}_data", ROOT / "recipes" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -202,7 +194,7 @@ def trained(reference, tmp_path_factory):
     from gapl.grounder.train import load_grounder
 
     out = tmp_path_factory.mktemp("grounder") / "g"
-    load_recipe("train_grounder").run(_grounder_cfg(reference[0], out))
+    grounder_train.run(_grounder_cfg(reference[0], out))
     model, _ = load_grounder(out / "grounder.pt")
     return out, {k: v.clone() for k, v in model.state_dict().items()}
 
@@ -239,7 +231,7 @@ def test_damaged_grounder_checkpoint_is_named_then_retrained(damage, reference, 
                                                 r"truncated or damaged .*delete it and train it again"):
         load_grounder(out / "grounder.pt")
     # recipes/train_grounder.py writes grounder.pt anew (resume=true: from the finished training state, no epoch rerun)
-    load_recipe("train_grounder").run(dict(_grounder_cfg(reference[0], out), resume=True))
+    grounder_train.run(dict(_grounder_cfg(reference[0], out), resume=True))
     _same_weights(out / "grounder.pt", trained)
     # the main job's stage: a damaged grounder.pt is retrained from the (intact) warm-up data
     TORCH_DAMAGE[damage](out / "grounder.pt")
@@ -247,7 +239,7 @@ def test_damaged_grounder_checkpoint_is_named_then_retrained(damage, reference, 
     cfg = {"scenario": "merge", "env": {"vehicles_count": 5}, "progress": False, "resume": False,
            "grounder": {"out": str(out), "lr": 1e-3, "max_epochs": 2, "patience": 2}}
     with caplog.at_level(logging.WARNING):
-        ckpt = load_recipe("gapl_ppo").stage_grounder(cfg, data, meta)
+        ckpt = decision_train.stage_grounder(cfg, data, meta)
     assert "retraining it from the warm-up data" in caplog.text and str(out / "grounder.pt") in caplog.text
     _, new_meta = load_grounder(ckpt, scenario="merge", n_vehicles=5)
     assert new_meta["data_identity"] == meta["identity"]
@@ -264,7 +256,7 @@ def test_damaged_training_state_starts_the_training_over(damage, reference, trai
     with pytest.raises(GrounderFileError, match=rf"grounder training state '{out / 'train_state.pt'}' cannot be read"):
         load_train_state(out / "train_state.pt")
     with caplog.at_level(logging.WARNING, logger="gapl.grounder.model"):
-        prov = load_recipe("train_grounder").run(dict(_grounder_cfg(reference[0], out), resume=True))
+        prov = grounder_train.run(dict(_grounder_cfg(reference[0], out), resume=True))
     assert "starting the grounder training over" in caplog.text
     assert prov["epochs_run"] == 3 and load_train_state(out / "train_state.pt")["finished"]
     _same_weights(out / "grounder.pt", trained)  # training from scratch is deterministic: the same model
@@ -309,20 +301,19 @@ def test_second_writer_of_an_artifact_directory_gets_locked_error(reference, hol
     generate_warmup(WarmupConfig(samples=SAMPLES, out=str(finished), **TINY), progress=False)
     data, meta = load_warmup(finished)
     with pytest.raises(LockedError, match=rf"grounder directory \(out=\) {g_new} is {who}"):
-        load_recipe("train_grounder").run(_grounder_cfg(finished, g_new))
+        grounder_train.run(_grounder_cfg(finished, g_new))
     assert not (g_new / "train_state.pt").exists()
-    gp = load_recipe("gapl_ppo")
     cfg = {"scenario": "merge", "env": {"vehicles_count": 5}, "progress": False, "resume": False,
            "grounder": {"out": str(g_new), "lr": 1e-3, "max_epochs": 2, "patience": 2}}
     with pytest.raises(LockedError, match=rf"grounder directory \(grounder.out=\) {g_new} is {who}"):
-        gp.stage_grounder(cfg, data, meta)
+        decision_train.stage_grounder(cfg, data, meta)
     assert not (g_new / "grounder.pt").exists()
     # a finished grounder of this data and config is read without the lock
     cfg["grounder"]["out"] = str(tmp_path / "g_done")
-    first = gp.stage_grounder(cfg, data, meta)
+    first = decision_train.stage_grounder(cfg, data, meta)
     mtime = first.stat().st_mtime_ns
     holder(tmp_path / "g_done")
-    assert gp.stage_grounder(cfg, data, meta) == first and first.stat().st_mtime_ns == mtime
+    assert decision_train.stage_grounder(cfg, data, meta) == first and first.stat().st_mtime_ns == mtime
     count("second writer of an artifact directory", 3, 3, lost=0)
 
 

@@ -10,8 +10,6 @@ with ``GAPL_FAULT_REPORT=<file>`` the totals are added to that JSON file (as tes
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 import json
 import logging
 import os
@@ -30,6 +28,7 @@ import pytest
 from fake_openai import FakeOpenAI
 from fault_counts import count
 from gapl.config import ConfigError
+from gapl.evaluation import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY = "sk-test-RELIABILITY-LLM-0123456789"
@@ -37,16 +36,6 @@ KEY = "sk-test-RELIABILITY-LLM-0123456789"
 def fake_key(monkeypatch):
     monkeypatch.setenv("OPENAI_API_KEY", KEY)
     return KEY
-
-
-def load_recipe(name: str):
-    moved = {"gapl_ppo": "gapl.decision.train", "evaluate": "gapl.evaluation.evaluate"}  # recipes are thin
-    if name in moved:
-        return importlib.import_module(moved[name])
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}_llm", ROOT / "recipes" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def compose(recipe: str, *overrides: str) -> dict:
@@ -490,6 +479,6 @@ def test_evaluate_unknown_provider_stops_before_any_episode(tmp_path):
                   "progress=false")
     with pytest.raises(ConfigError, match=r"llm.model='nosuchprov/model': the provider check .*LLM Provider NOT "
                                           r"provided"):
-        load_recipe("evaluate").run(cfg)
+        evaluate.run(cfg)
     assert not (tmp_path / "out").exists()
     count("provider: unknown provider (recipes/evaluate.py)", 1, 1)

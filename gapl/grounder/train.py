@@ -10,6 +10,9 @@
 * :func:`save_grounder` / :func:`load_grounder`: a checkpoint carries the model config, its
   normalisation (buffers), the scenario, the observation features and data provenance, and a
   load that does not match what the caller expects fails with a clear error.
+* :func:`run`: the whole grounder training run of ``recipes/train_grounder.py`` from its config
+  (``recipes/config/grounder.yaml``): validation before any data is read, the checked warm-up data,
+  the locked output directory, ``grounder.pt``, ``metrics.json``, ``curves.png`` and the logs.
 
 Damaged files: :func:`load_grounder` and :func:`load_train_state` check every member's zip CRC
 (``torch.load`` itself does not: a flipped byte in a tensor loads silently) and turn any read
@@ -363,3 +366,106 @@ def load_grounder(
     model.load_state_dict(payload["state_dict"])
     model.eval()
     return model, meta
+
+
+# ------------------------------------------------------------------ the training run (recipes/train_grounder.py)
+RUN_KEYS = ("data", "scenario", "out", "limit_samples", "model", "train", "progress", "resume", "logger")
+"""The keys of :func:`run`'s config (``recipes/config/grounder.yaml``)."""
+
+DATA_SHAPE_FIELDS = ("n_vehicles", "n_features")
+""":class:`~gapl.grounder.model.GrounderConfig` fields taken from the dataset, not from the config."""
+
+
+def validate(cfg: dict[str, Any]) -> tuple[TrainConfig, dict[str, Any]]:
+    """Checks :func:`run`'s whole config; returns ``(TrainConfig, model kwargs)``. Raises ``ConfigError``
+    naming the field and the allowed values (a missing optional logger package included)."""
+    import dataclasses
+
+    from gapl.config import check_choice, check_keys
+    from gapl.envs import SCENARIOS
+    from gapl.loggers import check_logger
+
+    check_keys("grounder config", cfg, RUN_KEYS)
+    check_choice("scenario", cfg.get("scenario"), SCENARIOS)
+    for key in ("data", "out"):
+        if not isinstance(cfg.get(key), str) or not cfg[key]:
+            raise ConfigError(f"{key}={cfg.get(key)!r} must be a non-empty path")
+    if cfg.get("limit_samples") is not None:
+        check_int("limit_samples", cfg["limit_samples"], min_value=1)
+    check_choice("progress", cfg.get("progress", True), (True, False))
+    check_choice("resume", cfg.get("resume", False), (True, False))
+    check_logger(cfg.get("logger", "csv"))  # a missing optional package stops here, before any data is read
+    sections = {"model": [f.name for f in dataclasses.fields(GrounderConfig) if f.name not in DATA_SHAPE_FIELDS],
+                "train": [f.name for f in dataclasses.fields(TrainConfig)]}
+    for section, allowed in sections.items():
+        if not isinstance(cfg.get(section), dict):
+            raise ConfigError(f"{section}={cfg.get(section)!r} must be a mapping with keys {sorted(allowed)}")
+        check_keys(section, cfg[section], allowed)
+    try:
+        tcfg = TrainConfig(**cfg["train"])
+    except (ConfigError, ValueError) as err:
+        raise ConfigError(f"train.{err}") from None
+    try:
+        GrounderConfig(**cfg["model"])  # shape fields get their defaults here; the dataset sets them later
+    except (ConfigError, ValueError) as err:
+        raise ConfigError(f"model.{err}") from None
+    return tcfg, dict(cfg["model"])
+
+
+def run(cfg: dict[str, Any]) -> dict[str, Any]:
+    """Trains a grounder on the warm-up dataset ``cfg["data"]`` and returns its provenance.
+
+    ``cfg`` has the keys :data:`RUN_KEYS`. Writes to ``cfg["out"]`` (locked while the run writes):
+    ``grounder.pt`` (:func:`save_grounder`, always written anew), ``metrics.json`` (held-out MAE /
+    R^2 / AUROC / Brier per head), ``curves.png``, ``train_state.pt`` after every epoch
+    (``resume=True`` continues from it) and the logs of :class:`gapl.loggers.RunLogger`.
+    """
+    from gapl.effects.warmup import load_warmup
+    from gapl.locks import DirLock
+
+    tcfg, model_kwargs = validate(cfg)  # before any data is read
+    data, meta = load_warmup(cfg["data"])  # verified against its checksums; a finished dataset needs no lock
+    if meta["config"]["scenario"] != cfg["scenario"]:
+        raise ValueError(f"scenario={cfg['scenario']!r} but the dataset at {cfg['data']!r} is {meta['config']['scenario']!r}")
+    with DirLock(cfg["out"], what="grounder directory (out=)"):
+        return _train_and_save(cfg, tcfg, model_kwargs, data, meta)
+
+
+def _train_and_save(cfg: dict[str, Any], tcfg: TrainConfig, model_kwargs: dict[str, Any], data, meta) -> dict[str, Any]:
+    from gapl.envs import FEATURES
+    from gapl.io import atomic_write_json
+    from gapl.loggers import RunLogger
+
+    data = data.to_tensordict()  # into memory: the warm-up set is small
+    obs, eff = data["observation"], data["effects"]
+    tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
+    if cfg.get("limit_samples") is not None:
+        tr = tr[: max(1, int(cfg["limit_samples"]) // 5)]
+    mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2], **model_kwargs)
+    out = Path(cfg["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    logger = RunLogger(cfg.get("logger", "csv"), out)  # logs/ (CSV) + the chosen one (docs/logging.md)
+    try:
+        model, history = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, logger=logger,
+                                        progress=cfg.get("progress", True), desc=f"grounder {cfg['scenario']}",
+                                        checkpoint=out / "train_state.pt", resume=cfg.get("resume", False))
+    finally:
+        logger.close()
+    metrics = effect_metrics(predict(model, obs[va]).numpy(), eff[va].numpy())
+    provenance = {
+        "scenario": cfg["scenario"],
+        "features": list(FEATURES),
+        "data": str(Path(cfg["data"]).resolve()),
+        "data_identity": meta["identity"],
+        "data_states": meta["states"],
+        "train_states": len(tr),
+        "val_states": len(va),
+        "train_config": cfg["train"],
+        "epochs_run": history["epochs_run"],
+        "best_val_loss": history["best_val"],
+        "val_metrics": metrics,
+    }
+    save_grounder(out / "grounder.pt", model, provenance)
+    atomic_write_json(out / "metrics.json", {"val_metrics": metrics, "history": history, **provenance})
+    plot_training_curves(history, out / "curves.png", f"grounder ({mcfg.arch}) on {cfg['scenario']}: {len(tr)} train states")
+    return provenance
