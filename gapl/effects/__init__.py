@@ -7,7 +7,7 @@
 """
 
 
-def __getattr__(name: str):  # ``from gapl.effects import step_effects`` (the names of the former flat module)
+def __getattr__(name: str):  # ``from gapl.effects import step_effects``: gapl.effects.functions' names on the package
     import importlib
 
     if name.startswith("__"):

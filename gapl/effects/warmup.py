@@ -1,6 +1,7 @@
 """Warm-up dataset for the Simulation-based Effect Grounder (paper: "Warm-up Pre-training").
 
-A uniform random policy drives episodes; at every visited state, o^SIM is computed for **all 5
+A uniform random policy drives episodes (``behaviour=random``, the paper's; ``mixed``:
+:data:`WARMUP_BEHAVIOURS`); at every visited state, o^SIM is computed for **all 5
 actions** by :func:`gapl.effects.rollouts.simulate_effects`. One *sample* is one (state, action, o^SIM)
 triple, so a state gives 5 samples and the paper's 24k samples are 4.8k states.
 
@@ -94,7 +95,7 @@ the states an ordinary, moving driver visits, which a random policy rarely reach
 
 _PAPER_READING = {"behaviour": "random", "epsilon": 0.2, "common_seeds": False}
 """Options beyond the paper's warm-up recipe, at the values that reproduce it: left out of a
-dataset's identity there, so one made before the options existed still matches."""
+dataset's identity there, so a ``meta.json`` without these fields matches the paper-reading config."""
 
 _ENV_KNOBS = (
     "lanes_count", "vehicles_density", "simulation_frequency", "policy_frequency", "duration", "highway_base",

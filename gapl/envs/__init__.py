@@ -1,6 +1,6 @@
 """The four scenarios as TorchRL envs (paper: "Experimental Settings"; Appendix A, environment configuration).
 
-* :mod:`gapl.envs.scenarios`  highway-env configs, observation features, :func:`make_env` (a ``GymEnv``)
+* :mod:`gapl.envs.scenarios`  highway-env configs, observation features, :func:`make_env` (a TorchRL ``GymWrapper``)
 * :mod:`gapl.envs.fast_sim`   the exact fast simulator (``env.fast_sim=true``, bit-identical to stock)
 """
 

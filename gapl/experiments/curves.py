@@ -45,7 +45,7 @@ CURVE_SEED = 10_000
 
 def episode_env_seed(seed: int, episode: int) -> int:
     """The env seed of ``(seed, episode)``: ``numpy.random.SeedSequence([seed, episode]).generate_state(2)[0]``,
-    the same formula as ``recipes/evaluate.py``'s ``episode_seeds`` (a test keeps them equal)."""
+    the same formula as :func:`gapl.evaluation.evaluate.episode_seeds` (a test keeps them equal)."""
     import numpy as np
 
     return int(np.random.SeedSequence([int(seed), int(episode)]).generate_state(2)[0])
@@ -101,7 +101,7 @@ def curve_due(frames: int, every_frames: int) -> bool:
 
 
 def curve_row(batch: int, frames: int, episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """One curve point from the main job's evaluation episodes (``recipes/gapl_ppo.py``'s records:
+    """One curve point from the main job's evaluation episodes (:func:`gapl.decision.train.evaluate_policy`'s records:
     ``crashed``, ``success``, ``return_env``, ``return_shaped``, ``mean_speed``, ``progress``, ``action_entropy``)."""
     from gapl.evaluation.metrics import driving_summary
 
