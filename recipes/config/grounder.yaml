@@ -1,5 +1,5 @@
 # Train the Simulation-based Effect Grounder on a warm-up dataset (recipes/warmup.py makes one).
-# python recipes/train_grounder.py data=artifacts/warmup/intersection
+# python recipes/train_grounder.py scenario=intersection   (data: artifacts/warmup/intersection)
 data: artifacts/warmup/${scenario}   # warm-up dataset folder (meta.json + data/)
 scenario: highway                    # must match the dataset's scenario
 out: artifacts/grounder/${scenario}  # checkpoint grounder.pt, curves.png, metrics.json, CSV logs
