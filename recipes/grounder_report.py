@@ -5,143 +5,21 @@ the training mean (per action and effect dimension) are fit on the first M sampl
 (whole episodes split 80/20 for early stopping) and scored on ``test_data``, held-out episodes
 generated with another seed. M = 0 is the untrained Transformer (random weights, no
 normalisation). Writes ``report.json`` + training-curve PNGs under ``out`` and markdown tables
-into ``doc``.
+into ``doc``. The command line over :func:`gapl.grounder.report.run` (config:
+recipes/config/grounder_report.yaml).
 """
 
 from __future__ import annotations
 
-import math
 import sys
-import time
 import warnings
-from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from gapl.grounder.report import run
+
 warnings.filterwarnings("ignore", category=DeprecationWarning)
-
-
-def fmt(x: float) -> str:
-    return "nan" if x != x else f"{x:.3f}"
-
-
-def metric_row(name: str, m: dict) -> str:
-    cells = [name]
-    for dim in ("reward", "crash", "energy", "comfort"):
-        cells += [fmt(m[dim]["mae"]), fmt(m[dim]["r2"])]
-    cells += [fmt(m["crash"]["auroc"]), fmt(m["crash"]["brier"])]
-    return "| " + " | ".join(cells) + " |"
-
-
-HEADER = ("| method | reward MAE | reward R² | crash MAE | crash R² | energy MAE | energy R² | comfort MAE | "
-          "comfort R² | crash AUROC | crash Brier |\n|---|---|---|---|---|---|---|---|---|---|---|")
-
-
-def run(cfg: dict, command: str) -> dict:
-    import torch
-
-    from gapl.envs import FEATURES
-    from gapl.grounder.model import GrounderConfig, build_grounder
-    from gapl.grounder.train import (
-        TrainConfig, effect_metrics, plot_training_curves, predict, save_grounder, split_by_episode, train_grounder,
-    )
-    from gapl.io import atomic_write_json
-    from gapl.effects.warmup import load_warmup
-
-    data, meta = load_warmup(cfg["data"])
-    test, test_meta = load_warmup(cfg["test_data"])
-    for m, path in ((meta, cfg["data"]), (test_meta, cfg["test_data"])):
-        if m["config"]["scenario"] != cfg["scenario"]:
-            raise ValueError(f"scenario={cfg['scenario']!r} but {path!r} holds {m['config']['scenario']!r}")
-    if meta["identity"]["seed"] == test_meta["identity"]["seed"]:
-        raise ValueError("test_data must be generated with another seed than data (independent episodes)")
-    tcfg = TrainConfig(**cfg["train"])
-    data, test = data.to_tensordict(), test.to_tensordict()
-    obs, eff, ep = data["observation"], data["effects"], data["episode"]
-    tobs, teff = test["observation"], test["effects"]
-    out = Path(cfg["out"])
-    out.mkdir(parents=True, exist_ok=True)
-    results: dict = {"command": command, "scenario": cfg["scenario"], "data": meta["identity"],
-                     "test_seed": test_meta["identity"]["seed"],
-                     "data_states": meta["states"], "test_states": test_meta["states"], "sizes": {}}
-    for size in cfg["sizes"]:
-        n_states = math.ceil(int(size) / 5)
-        if n_states > obs.shape[0]:
-            raise ValueError(f"sizes: {size} samples requested but {cfg['data']!r} has {obs.shape[0] * 5}")
-        row = {}
-        if n_states == 0:
-            torch.manual_seed(tcfg.seed)
-            model = build_grounder(GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2], **cfg["model"]))
-            row["transformer"] = {"metrics": effect_metrics(predict(model, tobs).numpy(), teff.numpy())}
-            results["sizes"][str(size)] = row
-            continue
-        o, e = obs[:n_states], eff[:n_states]
-        tr, va = split_by_episode(ep[:n_states], tcfg.val_fraction, tcfg.seed)
-        mean = e[tr].mean(0, keepdim=True).expand_as(teff)
-        row["training mean"] = {"metrics": effect_metrics(mean.numpy(), teff.numpy())}
-        for arch in cfg["archs"]:
-            mcfg = GrounderConfig(arch=arch, n_vehicles=obs.shape[1], n_features=obs.shape[2], **cfg["model"])
-            t0 = time.time()
-            model, hist = train_grounder(o[tr], e[tr], o[va], e[va], mcfg, tcfg, progress=cfg.get("progress", True),
-                                         desc=f"{arch} M={size}")
-            n_params = sum(p.numel() for p in model.parameters())
-            row[arch] = {
-                "metrics": effect_metrics(predict(model, tobs).numpy(), teff.numpy()),
-                "epochs": hist["epochs_run"], "seconds": round(time.time() - t0, 1), "parameters": n_params,
-                "train_states": len(tr), "val_states": len(va),
-            }
-            plot_training_curves(hist, out / f"curves_{arch}_{size}.png",
-                                 f"{arch} grounder, {cfg['scenario']}, warm-up {size} samples")
-            if arch == "transformer" and size == max(cfg["sizes"]):
-                save_grounder(cfg["checkpoint"], model, {
-                    "scenario": cfg["scenario"], "features": list(FEATURES), "data": str(Path(cfg["data"]).resolve()),
-                    "data_identity": meta["identity"], "train_states": len(tr), "val_states": len(va),
-                    "train_config": cfg["train"], "test_metrics": row[arch]["metrics"],
-                })
-        results["sizes"][str(size)] = row
-        atomic_write_json(out / "report.json", results)
-    atomic_write_json(out / "report.json", results)
-    write_markdown(cfg, results)
-    return results
-
-
-def write_markdown(cfg: dict, results: dict) -> None:
-    from gapl.io import atomic_write_bytes
-
-    sizes = [str(s) for s in cfg["sizes"]]
-    largest = results["sizes"][sizes[-1]]
-    lines = [
-        f"<!-- section:{cfg['scenario']} -->",
-        f"## {cfg['scenario']}",
-        "",
-        f"Command: `{results['command']}`",
-        "",
-        f"Test set: {results['test_states']} held-out states x 5 actions from independent episodes "
-        f"(`{cfg['test_data']}`, seed {results['test_seed']}, vs seed {results['data']['seed']} for training); targets are the mean of K perturbed "
-        f"rollouts (K = {results['data']['num_rollouts']}, L = {results['data']['horizon']}).",
-        "",
-        f"### Transformer vs baselines, warm-up {sizes[-1]} samples",
-        "",
-        HEADER,
-    ]
-    for name in ("training mean", "mlp", "transformer"):
-        if name in largest:
-            extra = f" ({largest[name]['parameters']} params)" if "parameters" in largest[name] else ""
-            lines.append(metric_row(name + extra, largest[name]["metrics"]))
-    lines += ["", "### Error against warm-up size (Transformer; paper Table 3 axis)", "", HEADER.replace("method", "warm-up samples")]
-    for s in sizes:
-        lines.append(metric_row(s, results["sizes"][s]["transformer"]["metrics"]))
-    lines += [f"<!-- end:{cfg['scenario']} -->", ""]
-    section = "\n".join(lines)
-    doc = Path(cfg["doc"])
-    text = doc.read_text() if doc.exists() else "# Grounder accuracy\n\n"
-    start, end = f"<!-- section:{cfg['scenario']} -->", f"<!-- end:{cfg['scenario']} -->"
-    if start in text and end in text:
-        text = text[: text.index(start)] + section.rstrip("\n") + text[text.index(end) + len(end):]
-    else:
-        text = text.rstrip("\n") + "\n\n" + section
-    atomic_write_bytes(doc, text.encode())
 
 
 @hydra.main(version_base=None, config_path="config", config_name="grounder_report")
@@ -150,7 +28,7 @@ def main(cfg: DictConfig) -> None:
     command = "python recipes/grounder_report.py " + " ".join(sys.argv[1:])
     try:
         run(values, command.strip())
-    except (FileNotFoundError, ValueError, TypeError) as err:
+    except (FileNotFoundError, ValueError, TypeError) as err:  # ConfigError is a ValueError
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
     print(f"wrote {values['doc']} and {values['out']}/report.json")

@@ -1,4 +1,4 @@
-"""gapl.evaluation.advice and recipes/advice_report.py: known-answer metrics, deterministic and resumable truth
+"""gapl.evaluation.advice, gapl.evaluation.advice_report and recipes/advice_report.py: known-answer metrics, deterministic and resumable truth
 sets, bad inputs named before any long work, the LLM path through an OpenAI-compatible server, the
 greedy planner."""
 
@@ -16,14 +16,12 @@ import torch
 import yaml
 
 from fake_openai import FakeOpenAI
-from gapl.evaluation import advice
+from gapl.evaluation import advice, advice_report
 from gapl.actions import ACTION_INDEX, N_ACTIONS
 from gapl.config import ConfigError
 from gapl.envs import FEATURES
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
-import advice_report  # noqa: E402
 
 TINY = dict(scenario="highway", states=6, num_rollouts=1, horizon=2, per_episode=1, stride=2, vehicles_count=5)
 
@@ -262,6 +260,24 @@ def test_report_with_grounder_and_llm_through_an_openai_compatible_server(truth_
     assert json.loads((tmp_path / "rep" / "report-highway.json").read_text())["truth"]["states"] == 6
     advice.update_doc(tmp_path / "advice.md", "highway", "<!-- section:highway -->\nnew\n<!-- end:highway -->\n")
     assert (tmp_path / "advice.md").read_text().count("section:highway") == 1
+
+
+def test_recipe_command_line_writes_the_report_and_names_bad_input(truth_dir, tmp_path):
+    g = save_tiny_grounder(tmp_path / "g.pt", "highway", n=5)
+    cmd = [sys.executable, str(ROOT / "recipes" / "advice_report.py"), "scenarios=[highway]", "generate=false",
+           f"grounder={g}", "llm_source=false", "progress=false", f"truth.out={truth_dir}", "truth.vehicles_count=5",
+           f"doc={tmp_path / 'advice.md'}", f"figures={tmp_path / 'fig'}", f"out={tmp_path / 'rep'}"]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.startswith("highway: 6 truth states (K = 1)\n  simulator K = 1 ") and "  grounder " in res.stdout
+    assert f"wrote {tmp_path / 'advice.md'}, {tmp_path / 'fig'}/ and {tmp_path / 'rep'}/" in res.stdout
+    report = json.loads((tmp_path / "rep" / "report-highway.json").read_text())
+    assert report["command"] == "python recipes/advice_report.py " + " ".join(cmd[2:])
+    assert f"Command: `{report['command']}`" in (tmp_path / "advice.md").read_text()
+    res = subprocess.run([*cmd, "scenarios=[mars]", f"doc={tmp_path / 'b.md'}"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 2 and "error: scenarios[]='mars' is not allowed" in res.stderr
+    assert not (tmp_path / "b.md").exists()
 
 
 # ------------------------------------------------------------------------- planners
