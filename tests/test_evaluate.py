@@ -1,4 +1,5 @@
-"""recipes/evaluate.py: deterministic for fixed seeds (whatever the number of workers), config errors."""
+"""recipes/evaluate.py (gapl.evaluation.evaluate): deterministic for fixed seeds (whatever the number of workers),
+the library's evaluate_planner gives the recipe's episodes, config errors."""
 
 import json
 import subprocess
@@ -36,6 +37,16 @@ def test_same_seeds_give_identical_episodes_with_one_or_two_workers(tmp_path):
     assert summary["n_episodes"] == 4 and summary["seeds"] == [0, 3]
     assert summary["collision_rate"] == pytest.approx(sum(r["crashed"] for r in a) / 4)
     assert "collision rate" in res1.stdout and "ADE [m]" in res1.stdout
+    # the library, without a config: the same (seed, episode) pairs give the same episodes, in any order
+    from gapl.evaluation.evaluate import evaluate_planner
+    from gapl.evaluation.planners import make_planner
+
+    records = evaluate_planner(make_planner("random", scenario="merge", vehicles_count=5), "merge", [(3, 1), (0, 0)],
+                               vehicles_count=5, max_steps=4)
+    lib = [json.loads(json.dumps(r.to_json())) for r in records]
+    for r in lib:
+        r.pop("decision_ms")
+    assert lib == [a[3], a[0]]
 
 
 def test_target_trajectory_does_not_depend_on_the_planner(tmp_path):

@@ -14,6 +14,11 @@ one process. Actions are deterministic (trained policies: argmax). Writes, atomi
   provenance (LLM backend, checkpoints) and the config;
 
 and prints a table.
+
+:func:`run` is that config-driven entry point (``recipes/evaluate.py``). Without a config,
+:func:`evaluate_planner` plays a planner on given ``(seed, episode)`` pairs and returns their
+:class:`~gapl.evaluation.metrics.EpisodeRecord`\ s (the same env and planner seeds as :func:`run`), and
+:func:`play_episode` plays one episode on a given env.
 """
 
 from __future__ import annotations
@@ -22,13 +27,13 @@ import json
 import os
 import time
 import warnings
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-
-
 TOP_KEYS = ("planner", "scenario", "episodes", "seeds", "workers", "max_steps", "checkpoint", "grounder", "env",
             "planner_options", "llm", "out", "progress", "shaped_from", "video", "video_episodes", "video_fps")
+"""The keys of :func:`run`'s config (``recipes/config/evaluate.yaml``)."""
 
 
 def episode_seeds(seed: int, episode: int) -> tuple[int, int]:
@@ -46,7 +51,8 @@ def checkpoint_for(cfg: dict, seed: int, key: str = "checkpoint") -> str | None:
 
 
 def validate(cfg: dict) -> None:
-    """Fail before any work, naming the field and the allowed values."""
+    """Checks :func:`run`'s config before any work (:class:`~gapl.config.ConfigError` naming the field and the
+    allowed values; ``FileNotFoundError`` for a missing checkpoint or grounder; a damaged checkpoint fails here)."""
     from gapl.config import ConfigError, check_choice, check_int, check_keys
     from gapl.envs import SCENARIOS, scenario_config
     from gapl.llm.evaluator import LLMConfig
@@ -150,18 +156,27 @@ def scorer_for(cfg: dict, seed: int):
     return _WORKER[key]
 
 
-def run_episode(cfg: dict, env, planner, seed: int, episode: int):
+def play_episode(env, planner, scenario: str, seed: int, episode: int, *, max_steps: int | None = None,
+                 name: str | None = None, make_recorder: Callable[[], Any] | None = None):
+    """Plays the (``seed``, ``episode``) episode of ``planner`` on the gym ``env`` and returns its
+    :class:`~gapl.evaluation.metrics.EpisodeRecord`.
+
+    The env and the planner are reset with :func:`episode_seeds`; the episode ends when the env ends
+    it or after ``max_steps`` decisions (``truncated``). ``name`` is the record's ``planner``
+    (default ``planner.name``). ``make_recorder``, called once after the resets, may return a
+    :class:`gapl.video.EpisodeRecorder` (or None) that records the episode. The planner's
+    ``on_episode_end`` gets the record; ``shaped_return`` stays None (see :func:`evaluate_planner`)."""
     from gapl.evaluation.metrics import EpisodeTracker, goal_reached, route_reference
 
     env_seed, planner_seed = episode_seeds(seed, episode)
     obs, info = env.reset(seed=env_seed)
     planner.reset(env, planner_seed)
-    reference = route_reference(env, cfg["scenario"])
+    reference = route_reference(env, scenario)
     tracker = EpisodeTracker(reference, info)
     calls0, prompts0 = planner.llm_counts()
     llm0 = _llm_spent(planner)
-    recorder = video_recorder(cfg, env, planner, seed, episode)
-    limit = cfg["max_steps"] or 10**9
+    recorder = make_recorder() if make_recorder is not None else None
+    limit = max_steps or 10**9
     truncated = False
     while True:
         if recorder is not None:
@@ -179,17 +194,58 @@ def run_episode(cfg: dict, env, planner, seed: int, episode: int):
             truncated = True
             break
     calls, prompts = planner.llm_counts()
-    record = tracker.finish(planner=cfg["planner"], scenario=cfg["scenario"], seed=seed, episode=episode,
+    record = tracker.finish(planner=name or planner.name, scenario=scenario, seed=seed, episode=episode,
                             env_seed=env_seed, truncated=truncated, llm_calls=calls - calls0,
-                            llm_prompts=prompts - prompts0, arrived=goal_reached(env, cfg["scenario"], reference))
+                            llm_prompts=prompts - prompts0, arrived=goal_reached(env, scenario, reference))
     record.extra.update({k: v - llm0[k] for k, v in _llm_spent(planner).items()})
     if recorder is not None:
         record.extra["video"] = recorder.finish(info)
     planner.on_episode_end(record)
-    scorer = scorer_for(cfg, seed)
+    return record
+
+
+def _score(record, scorer) -> None:
+    """Fills ``record.shaped_return`` from a :class:`~gapl.evaluation.shaped_return.ShapedReturnScorer`."""
     if scorer is not None:  # after the episode: the replay never touches the evaluated env or planner
         record.shaped_return = scorer.score(record.env_seed, record.actions, record.trajectory)
         record.extra["shaped_from"] = scorer.checkpoint
+
+
+def evaluate_planner(planner, scenario: str, episodes: Iterable[tuple[int, int]], *, env=None,
+                     vehicles_count: int = 10, env_knobs: dict[str, Any] | None = None, max_steps: int | None = None,
+                     scorer=None) -> list:
+    """Plays ``planner`` (a :class:`gapl.evaluation.planners.Planner`, e.g. from
+    :func:`~gapl.evaluation.planners.make_planner`) on the ``(seed, episode)`` pairs ``episodes``, in
+    order, and returns their :class:`~gapl.evaluation.metrics.EpisodeRecord`\ s.
+
+    An episode's env and planner seeds depend only on its pair (:func:`episode_seeds`), so a pair
+    gives the episode ``recipes/evaluate.py seeds=[seed]`` plays as number ``episode`` with the same
+    env settings (a planner with memory across episodes, Reflexion, also needs the same earlier
+    episodes before it). ``env``: a gym env of ``scenario`` (:func:`gapl.envs.make_gym_env`); when
+    None one is made from ``vehicles_count`` and ``env_knobs`` and closed at the end. ``scorer``: a
+    :class:`~gapl.evaluation.shaped_return.ShapedReturnScorer` that fills each ``shaped_return``."""
+    own_env = env is None
+    if own_env:
+        from gapl.envs import make_gym_env
+
+        env = make_gym_env(scenario, vehicles_count=vehicles_count, **dict(env_knobs or {}))
+    try:
+        records = []
+        for seed, episode in episodes:
+            record = play_episode(env, planner, scenario, int(seed), int(episode), max_steps=max_steps)
+            _score(record, scorer)
+            records.append(record)
+        return records
+    finally:
+        if own_env:
+            env.close()
+
+
+def run_episode(cfg: dict, env, planner, seed: int, episode: int):
+    """:func:`play_episode` with :func:`run`'s config: its ``max_steps``, videos and ``shaped_from`` scorer."""
+    record = play_episode(env, planner, cfg["scenario"], seed, episode, max_steps=cfg["max_steps"],
+                          name=cfg["planner"], make_recorder=lambda: video_recorder(cfg, env, planner, seed, episode))
+    _score(record, scorer_for(cfg, seed))
     return record
 
 
@@ -220,7 +276,7 @@ def video_recorder(cfg: dict, env, planner, seed: int, episode: int):
 
 
 def run_unit(cfg: dict, seed: int, episodes: list[int]) -> list[dict]:
-    """Episodes of one seed, in order, in this process."""
+    """Episodes of one seed, in order, in this process (JSON records; one task of :func:`run`'s worker pool)."""
     env, planner = build(cfg, seed)
     return [run_episode(cfg, env, planner, seed, ep).to_json() for ep in episodes]
 
@@ -268,15 +324,18 @@ def _write_episodes(path: Path, records: list[dict]) -> None:
 
 
 def run(cfg: dict) -> dict:
+    """Evaluates ``cfg["planner"]`` on ``cfg["episodes"]`` episodes of each of ``cfg["seeds"]`` and returns the summary.
+
+    ``cfg`` has the keys :data:`TOP_KEYS` (``recipes/config/evaluate.yaml``); it is checked first
+    (:func:`validate`), then a planner that may ask an LLM checks its provider with one request. Writes
+    ``<out>/episodes.jsonl`` (as results arrive) and ``<out>/summary.json`` (module docstring)."""
     from tqdm.auto import tqdm
 
-    from gapl.io import atomic_write_json, package_versions
     from gapl.evaluation.metrics import summarize
-    from gapl.evaluation.planners import PLANNER_CLASSES, PLANNERS
+    from gapl.evaluation.planners import PLANNER_CATEGORIES, PLANNER_CLASSES, PLANNERS
+    from gapl.io import atomic_write_json, package_versions
 
     validate(cfg)
-    from gapl.evaluation.planners import PLANNER_CATEGORIES
-
     if PLANNER_CATEGORIES[cfg["planner"]] != "classical":  # may ask the LLM: a hosted one gets one request first
         from gapl.llm.evaluator import LLMConfig, check_provider
 
