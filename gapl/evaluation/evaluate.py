@@ -17,7 +17,7 @@ and prints a table.
 
 :func:`run` is that config-driven entry point (``recipes/evaluate.py``). Without a config,
 :func:`evaluate_planner` plays a planner on given ``(seed, episode)`` pairs and returns their
-:class:`~gapl.evaluation.metrics.EpisodeRecord`\ s (the same env and planner seeds as :func:`run`), and
+:class:`~gapl.evaluation.metrics.EpisodeRecord` objects (the same env and planner seeds as :func:`run`), and
 :func:`play_episode` plays one episode on a given env.
 """
 
@@ -216,7 +216,7 @@ def evaluate_planner(planner, scenario: str, episodes: Iterable[tuple[int, int]]
                      scorer=None) -> list:
     """Plays ``planner`` (a :class:`gapl.evaluation.planners.Planner`, e.g. from
     :func:`~gapl.evaluation.planners.make_planner`) on the ``(seed, episode)`` pairs ``episodes``, in
-    order, and returns their :class:`~gapl.evaluation.metrics.EpisodeRecord`\ s.
+    order, and returns their :class:`~gapl.evaluation.metrics.EpisodeRecord` objects.
 
     An episode's env and planner seeds depend only on its pair (:func:`episode_seeds`), so a pair
     gives the episode ``recipes/evaluate.py seeds=[seed]`` plays as number ``episode`` with the same
