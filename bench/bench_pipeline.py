@@ -54,7 +54,9 @@ def train_fps(recipe, scenario: str, preset: str, kind: str, frames: int, tmp: P
     import torch
     from omegaconf import OmegaConf
 
-    base = OmegaConf.load(ROOT / "recipes" / "config" / "gapl_ppo.yaml")
+    from gapl.config import load_recipe_config
+
+    base = load_recipe_config(ROOT / "recipes" / "config" / "gapl_ppo.yaml")  # schema defaults + the YAML
     base.pop("hydra", None)
     run = tmp / f"{scenario}-{preset}-{kind}"
     cfg = OmegaConf.to_container(OmegaConf.merge(base, OmegaConf.from_dotlist([

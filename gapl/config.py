@@ -95,6 +95,36 @@ def check_keys(field: str, given: Mapping[str, Any], allowed: Iterable[str]) -> 
         raise ConfigError(f"{field}: unknown key(s) {unknown}; allowed keys: {allowed}")
 
 
+RECIPE_SCHEMAS = {"gapl_ppo_schema": "gapl.decision.config"}
+"""Hydra ``ConfigStore`` schemas of the recipes' configs -> the module that registers it on import."""
+
+
+def load_recipe_config(path: str | Any) -> Any:
+    """A recipe's YAML config as Hydra composes it without overrides, as an (unresolved) ``DictConfig``:
+    the schemas of its ``defaults:`` list (:data:`RECIPE_SCHEMAS`) with the file's own values merged
+    in at ``_self_``. For code that merges overrides itself without Hydra's global state."""
+    import importlib
+
+    from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
+
+    body = OmegaConf.load(path)
+    defaults = list(body.pop("defaults", None) or [])
+    parts = []
+    for entry in defaults or ["_self_"]:
+        if entry == "_self_":
+            parts.append(body)
+            continue
+        if entry not in RECIPE_SCHEMAS:
+            raise ConfigError(f"{path}: defaults entry {entry!r} is not a known schema; allowed: "
+                              f"{sorted(RECIPE_SCHEMAS)} or _self_")
+        importlib.import_module(RECIPE_SCHEMAS[entry])
+        parts.append(OmegaConf.create(ConfigStore.instance().load(f"{entry}.yaml").node))
+    if "_self_" not in defaults and defaults:
+        parts.append(body)
+    return OmegaConf.merge(*parts)
+
+
 def flatten_keys(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     """Nested mappings to dotted keys (``{"env": {"vehicles_count": 5}}`` -> ``{"env.vehicles_count": 5}``);
     an empty mapping stays one value."""

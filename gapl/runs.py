@@ -42,10 +42,10 @@ RESUME_KEYS = ("scenario", "preset", "seed", "env", "warmup.samples", "warmup.ho
 checkpoint's run: what defines the env, the data, the reward and the model."""
 
 RESUME_KEYS_GROUNDER = ("grounder.max_epochs", "grounder.patience", "grounder.lr")
-"""Also compared for the presets with a grounder (``gapl``, ``wo_llm``)."""
+"""Also compared for the presets with a grounder (``Preset.uses_grounder``: ``gapl``, ``wo_llm``)."""
 
 RESUME_KEYS_LLM = ("llm.model", "llm.temperature", "llm.n_samples", "llm.quantize")
-"""Also compared for the presets with an LLM (``gapl``, ``wo_sim``)."""
+"""Also compared for the presets with an LLM (``Preset.uses_llm``: ``gapl``, ``wo_sim``)."""
 
 RESUME_KEYS_CURVE = ("eval.every_frames", "eval.curve_episodes")
 """Also compared when either run takes learning-curve points (``eval.every_frames`` > 0; a config
@@ -110,10 +110,12 @@ _MISSING = object()
 
 def resume_keys(preset: str) -> tuple[str, ...]:
     """The keys :func:`config_differences` compares for a run of ``preset``."""
-    keys = RESUME_KEYS
-    if preset in ("gapl", "wo_llm"):
+    from gapl.decision.pipeline import PRESETS
+
+    keys, spec = RESUME_KEYS, PRESETS.get(preset)
+    if spec is not None and spec.uses_grounder:
         keys += RESUME_KEYS_GROUNDER
-    if preset in ("gapl", "wo_sim"):
+    if spec is not None and spec.uses_llm:
         keys += RESUME_KEYS_LLM
     return keys
 

@@ -1,4 +1,5 @@
-"""GAPL end to end: ``python recipes/gapl_ppo.py scenario=merge`` (config: recipes/config/gapl_ppo.yaml).
+"""GAPL end to end: ``python recipes/gapl_ppo.py scenario=merge`` (config: recipes/config/gapl_ppo.yaml,
+fields: :class:`gapl.decision.config.TrainRunConfig`).
 
 The command line over :func:`gapl.decision.train.run`: warm-up data, grounder, joint PPO + distiller
 training, evaluation summary (printed as JSON, written to ``<out>/summary.json``)."""
@@ -12,7 +13,7 @@ import warnings
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from gapl.decision.train import run
+from gapl.decision.train import run  # also registers the config schema (gapl.decision.config)
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 warnings.filterwarnings("ignore", category=FutureWarning)

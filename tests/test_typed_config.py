@@ -66,3 +66,99 @@ def test_not_strict_ignores_unknown_keys_and_checks_nothing():
 def test_describe_lists_every_field_with_its_doc():
     rows = {name: (default, doc) for name, default, doc in describe(Outer)}
     assert rows["inner.workers"] == (2, "processes") and rows["knobs"] == ({}, "free mapping")
+
+
+# ----------------------------------------------------------------------------- the main job's config
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+def _hydra_compose(*overrides):
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base=None):
+        cfg = compose("gapl_ppo", overrides=list(overrides))
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def test_hydra_composes_the_dataclass_defaults():
+    from gapl.decision.config import TrainRunConfig
+
+    composed = _hydra_compose("scenario=merge", "ppo.lr=0.001")
+    typed = TrainRunConfig.from_dict(composed)
+    assert typed == TrainRunConfig.from_dict({"scenario": "merge", "ppo": {"lr": 0.001}})
+    assert typed.out == "runs/gapl_ppo/merge-gapl-s0" and typed.warmup.out == "artifacts/warmup/merge-n10"
+    assert composed == typed.to_dict()
+
+
+def test_load_recipe_config_equals_hydra_compose():
+    from omegaconf import OmegaConf
+
+    from gapl.config import load_recipe_config
+
+    base = load_recipe_config(ROOT / "recipes" / "config" / "gapl_ppo.yaml")
+    base.pop("hydra")
+    assert OmegaConf.to_container(base, resolve=True) == _hydra_compose()
+
+
+def test_the_yaml_writes_no_default():
+    from omegaconf import OmegaConf
+
+    body = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "gapl_ppo.yaml"))
+    assert set(body) == {"defaults", "hydra"}
+
+
+def test_every_field_has_a_doc():
+    from gapl.decision.config import TrainRunConfig
+
+    missing = [name for name, _, doc in describe(TrainRunConfig) if not doc and not name.startswith("llm.")]
+    assert missing == []
+
+
+def test_typed_config_runs_the_same_checks_as_the_dict():
+    from gapl.decision.config import TrainRunConfig
+
+    for raw, match in (({"preset": "fancy"}, "preset='fancy' is not allowed"),
+                       ({"ppo": {"frames_per_batch": 30, "num_envs": 4}}, "must be a multiple of ppo.num_envs=4"),
+                       ({"ppo": {"d_model": 18}}, "must be a multiple of 4"),
+                       ({"decision": {"w_llm": 0.5}}, "sum to 1"),
+                       ({"eval": {"every_frames": 100}}, "every_frames"),
+                       ({"llm": {"max_calls": 3}}, "llm.max_calls=3 needs collector.kind=single"),
+                       ({"warmup": {"horizon": 0}}, r"horizon=0 is out of range"),
+                       ({"grounder": {"lr": 0}}, r"lr=0.0 is out of range")):
+        with pytest.raises(ConfigError, match=match):
+            TrainRunConfig.from_dict(raw)
+
+
+def test_presets_are_typed():
+    from gapl.decision.pipeline import PRESETS, get_preset, preset_weights
+
+    assert list(PRESETS) == ["gapl", "wo_llm", "wo_sim", "wo_distiller"]
+    gapl, wo_llm, wo_sim, plain = PRESETS.values()
+    assert (gapl.uses_llm, gapl.uses_grounder, gapl.trains_distiller) == (True, True, True)
+    assert wo_llm.uses_grounder and not wo_llm.uses_llm and wo_sim.uses_llm and not wo_sim.uses_grounder
+    assert not plain.shapes_reward and plain.weights(0.3, 0.6, 0.1) == (0.0, 0.0, 1.0)
+    assert wo_llm.weights(0.3, 0.6, 0.1) == (0.0, 0.8999999999999999, 0.1) == preset_weights("wo_llm", 0.3, 0.6, 0.1)
+    assert get_preset(gapl) is gapl
+    with pytest.raises(ConfigError, match=r"preset='x' is not allowed; allowed values: \['gapl', 'wo_llm'"):
+        get_preset("x")
+
+
+def test_shaped_reward_defaults_are_written_once():
+    import inspect
+
+    from gapl.decision.config import DecisionConfig
+    from gapl.decision.pipeline import make_gapl_env
+    from gapl.decision.transforms import DistillerTransform, ShapedRewardTransform
+    from gapl.decision.utility import DISTILLER_ALPHA, SHAPED_REWARD_WEIGHTS
+
+    d = DecisionConfig()
+    assert d.weights == SHAPED_REWARD_WEIGHTS and d.alpha == DISTILLER_ALPHA
+    sig = inspect.signature(make_gapl_env).parameters
+    assert sig["weights"].default == SHAPED_REWARD_WEIGHTS and sig["alpha"].default == DISTILLER_ALPHA
+    shaped = inspect.signature(ShapedRewardTransform).parameters
+    assert tuple(shaped[k].default for k in ("w_llm", "w_gro", "w_env")) == SHAPED_REWARD_WEIGHTS
+    assert inspect.signature(DistillerTransform).parameters["alpha"].default == DISTILLER_ALPHA
+    for path in ("gapl/decision/pipeline.py", "gapl/decision/transforms.py", "gapl/decision/config.py"):
+        text = (ROOT / path).read_text()
+        assert "0.3, 0.6, 0.1" not in text and "= 0.9" not in text, path

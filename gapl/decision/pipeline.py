@@ -1,11 +1,11 @@
-"""``make_*`` factories of the GAPL pipeline, shared by ``recipes/gapl_ppo.py`` and user code.
+"""``make_*`` factories of the GAPL pipeline, shared by the main job (:mod:`gapl.decision.train`) and user code.
 
-Presets (paper Table 2):
+Presets (paper Table 2; :data:`PRESETS`, one :class:`Preset` each):
 
 =============  ==================  ===============================  =========================
 preset         stages              shaped reward (w_llm, w_gro, w_env)  distiller
 =============  ==================  ===============================  =========================
-gapl           LLM + grounder      config (default 0.3, 0.6, 0.1)     trained jointly
+gapl           LLM + grounder      config (SHAPED_REWARD_WEIGHTS)     trained jointly
 wo_llm         grounder only       (0, w_llm + w_gro, w_env)         none (u = psi(o^GRO))
 wo_sim         LLM only            (w_llm + w_gro, 0, w_env)         none (u = psi(o^LLM))
 wo_distiller   none                env reward only (plain PPO)       none
@@ -20,36 +20,90 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-PRESETS = ("gapl", "wo_llm", "wo_sim", "wo_distiller")
+from gapl.config import option
+from gapl.decision.utility import DISTILLER_ALPHA, SHAPED_REWARD_WEIGHTS
+
+@dataclass(frozen=True)
+class Preset:
+    """One row of the table above: which stages a preset runs and how it weighs the shaped reward.
+
+    Attributes:
+        name: the ``preset=`` value.
+        uses_llm: runs the LLM stage (``LLMEffectTransform``; needs an LLM evaluator and provider check).
+        uses_grounder: runs the grounder stage (``GrounderTransform``; needs a trained grounder).
+        trains_distiller: the distiller loss joins the PPO loss (``L = lambda_PPO L_PPO + lambda_Dis L_Dis``).
+        distiller_mode: the ``DistillerTransform`` mode (``distill``, ``gro_only``, ``llm_only``), or
+            ``None``: no reward stages, the env reward as is (plain PPO).
+        weights_rule: how :meth:`weights` maps the configured ``(w_llm, w_gro, w_env)``: ``as_configured``,
+            ``llm_to_gro`` (the LLM weight moves to the grounder), ``gro_to_llm`` or ``env_only``.
+    """
+
+    name: str
+    uses_llm: bool
+    uses_grounder: bool
+    trains_distiller: bool
+    distiller_mode: str | None
+    weights_rule: str
+
+    WEIGHTS_RULES = ("as_configured", "llm_to_gro", "gro_to_llm", "env_only")
+
+    @property
+    def shapes_reward(self) -> bool:
+        """Whether the env has the reward stages (``DistillerTransform`` + ``ShapedRewardTransform``)."""
+        return self.distiller_mode is not None
+
+    def weights(self, w_llm: float, w_gro: float, w_env: float) -> tuple[float, float, float]:
+        """The shaped-reward weights this preset trains with, from the configured ones."""
+        if self.weights_rule == "llm_to_gro":
+            return 0.0, w_llm + w_gro, w_env
+        if self.weights_rule == "gro_to_llm":
+            return w_llm + w_gro, 0.0, w_env
+        if self.weights_rule == "env_only":
+            return 0.0, 0.0, 1.0
+        return w_llm, w_gro, w_env
 
 
-def preset_weights(preset: str, w_llm: float, w_gro: float, w_env: float) -> tuple[float, float, float]:
+PRESETS: dict[str, Preset] = {p.name: p for p in (
+    Preset("gapl", uses_llm=True, uses_grounder=True, trains_distiller=True, distiller_mode="distill",
+           weights_rule="as_configured"),
+    Preset("wo_llm", uses_llm=False, uses_grounder=True, trains_distiller=False, distiller_mode="gro_only",
+           weights_rule="llm_to_gro"),
+    Preset("wo_sim", uses_llm=True, uses_grounder=False, trains_distiller=False, distiller_mode="llm_only",
+           weights_rule="gro_to_llm"),
+    Preset("wo_distiller", uses_llm=False, uses_grounder=False, trains_distiller=False, distiller_mode=None,
+           weights_rule="env_only"),
+)}
+"""The presets by name (paper Table 2)."""
+
+
+def get_preset(preset: str | Preset) -> Preset:
+    """The :class:`Preset` of a name (``ConfigError`` naming the allowed ones) or the preset itself."""
+    if isinstance(preset, Preset):
+        return preset
     from gapl.config import check_choice
 
-    check_choice("preset", preset, PRESETS)
-    if preset == "wo_llm":
-        return 0.0, w_llm + w_gro, w_env
-    if preset == "wo_sim":
-        return w_llm + w_gro, 0.0, w_env
-    if preset == "wo_distiller":
-        return 0.0, 0.0, 1.0
-    return w_llm, w_gro, w_env
+    return PRESETS[check_choice("preset", preset, PRESETS)]
+
+
+def preset_weights(preset: str | Preset, w_llm: float, w_gro: float, w_env: float) -> tuple[float, float, float]:
+    """:meth:`Preset.weights` of ``preset``."""
+    return get_preset(preset).weights(w_llm, w_gro, w_env)
 
 
 def make_gapl_env(
     scenario: str,
     *,
-    preset: str = "gapl",
+    preset: str | Preset = "gapl",
     num_envs: int = 4,
     grounder_checkpoint: str | None = None,
     distiller=None,
     reward_norm=None,
     llm_config=None,
-    alpha: float = 0.9,
+    alpha: float = DISTILLER_ALPHA,
     utility_baseline: str = "actions",
     env_reward_norm: str = "running",
     update_reward_norm: bool = True,
-    weights: tuple[float, float, float] = (0.3, 0.6, 0.1),
+    weights: tuple[float, float, float] = SHAPED_REWARD_WEIGHTS,
     top_n: int = 5,
     horizon: int = 10,
     seq_len: int = 4,
@@ -93,18 +147,18 @@ def make_gapl_env(
         base = SerialEnv(num_envs, create)
     if seed is not None:
         base.set_seed(seed)
-    w_llm, w_gro, w_env = preset_weights(preset, *weights)
+    preset = get_preset(preset)
+    w_llm, w_gro, w_env = preset.weights(*weights)
     stages = []
-    if preset in ("gapl", "wo_sim"):
+    if preset.uses_llm:
         stages.append(LLMEffectTransform(scenario, llm_config, horizon=horizon, top_n=top_n, env_knobs=env_knobs,
                                          evaluator=evaluator))
-    if preset in ("gapl", "wo_llm"):
+    if preset.uses_grounder:
         stages.append(GrounderTransform(grounder_checkpoint, scenario=scenario, n_vehicles=vehicles_count))
-    if preset != "wo_distiller" and not reward_stages:  # the env reward, summed as in the full stack
+    if preset.shapes_reward and not reward_stages:  # the env reward, summed as in the full stack
         sums = RewardSum(in_keys=["reward"], out_keys=[("gapl", "episode_env_reward")])
-    elif preset != "wo_distiller":
-        mode = {"gapl": "distill", "wo_llm": "gro_only", "wo_sim": "llm_only"}[preset]
-        stages.append(DistillerTransform(distiller, alpha=alpha, reward_norm=reward_norm, mode=mode,
+    elif preset.shapes_reward:
+        stages.append(DistillerTransform(distiller, alpha=alpha, reward_norm=reward_norm, mode=preset.distiller_mode,
                                          baseline=utility_baseline, env_reward_norm=env_reward_norm,
                                          update_norm=update_reward_norm))
         stages.append(ShapedRewardTransform(w_llm=w_llm, w_gro=w_gro, w_env=w_env))
@@ -121,56 +175,60 @@ def make_gapl_env(
 
 
 LEGACY_ENV_REWARD_NORM = "none"
-"""``decision.env_reward_norm`` of a run whose config predates the key (2026-12-15): its ``Nor(r_env)``
-was never updated (the TransformedEnv eval-mode pitfall, :class:`gapl.transforms.DistillerTransform`),
-i.e. the identity."""
+"""``decision.env_reward_norm`` of a stored run config without the key: its ``Nor(r_env)`` was the
+identity (never updated: the TransformedEnv eval-mode pitfall, :class:`gapl.decision.transforms.DistillerTransform`)."""
 
 
-def make_gapl_env_from_config(cfg: dict[str, Any], grounder_checkpoint, distiller, reward_norm, evaluator, *,
+def run_config(cfg):
+    """A :class:`gapl.decision.config.TrainRunConfig` as is; a plain dict (a run's stored config, or a
+    partial one: missing keys get the defaults) read by :meth:`~gapl.decision.config.TrainRunConfig.from_stored`."""
+    from gapl.decision.config import TrainRunConfig
+
+    return cfg if isinstance(cfg, TrainRunConfig) else TrainRunConfig.from_stored(cfg)
+
+
+def make_gapl_env_from_config(cfg, grounder_checkpoint, distiller, reward_norm, evaluator, *,
                               num_envs: int, seed: int | None, update_reward_norm: bool = True,
                               batched: str = "parallel", reward_stages: bool = True):
-    """:func:`make_gapl_env` from a ``recipes/gapl_ppo.py`` config (its ``decision``, ``warmup``, ``ppo`` and
-    ``env`` groups): the env of training (``update_reward_norm=True``), of the recipe's evaluation and of
+    """:func:`make_gapl_env` from a main-job config (:class:`gapl.decision.config.TrainRunConfig`, or a
+    run's stored config dict: :func:`run_config`; its ``decision``, ``warmup``, ``ppo`` and ``env``
+    sections): the env of training (``update_reward_norm=True``), of the final evaluation and of
     shaped-return replays (``False``: ``Nor(r_env)`` frozen). ``batched``, ``reward_stages``: as in
     :func:`make_gapl_env`."""
-    d = cfg["decision"]
+    cfg = run_config(cfg)
+    d = cfg.decision
     return make_gapl_env(
-        cfg["scenario"], preset=cfg["preset"], num_envs=num_envs,
+        cfg.scenario, preset=cfg.preset, num_envs=num_envs,
         grounder_checkpoint=str(grounder_checkpoint) if grounder_checkpoint else None,
-        distiller=distiller, reward_norm=reward_norm, alpha=d["alpha"], utility_baseline=d["utility_baseline"],
-        env_reward_norm=d.get("env_reward_norm", LEGACY_ENV_REWARD_NORM), update_reward_norm=update_reward_norm,
-        weights=(d["w_llm"], d["w_gro"], d["w_env"]),
-        top_n=d["top_n"], horizon=cfg["warmup"]["horizon"], seq_len=cfg["ppo"]["seq_len"],
-        vehicles_count=cfg["env"]["vehicles_count"], env_knobs=dict(cfg["env"]["knobs"]), seed=seed,
+        distiller=distiller, reward_norm=reward_norm, alpha=d.alpha, utility_baseline=d.utility_baseline,
+        env_reward_norm=d.env_reward_norm, update_reward_norm=update_reward_norm, weights=d.weights,
+        top_n=d.top_n, horizon=cfg.warmup.horizon, seq_len=cfg.ppo.seq_len,
+        vehicles_count=cfg.env.vehicles_count, env_knobs=dict(cfg.env.knobs), seed=seed,
         evaluator=evaluator, batched=batched, reward_stages=reward_stages)
 
 
 COLLECTOR_KINDS = ("multi_sync", "single")
-"""``collector.kind`` of ``recipes/gapl_ppo.py`` (see :class:`TrainingCollection`)."""
+"""``collector.kind`` of the main job (see :class:`TrainingCollection`)."""
 
 
 @dataclass(frozen=True)
 class CollectorConfig:
-    """``collector:`` of ``recipes/config/gapl_ppo.yaml`` (the defaults live there).
+    """``collector:`` how training batches are collected (:class:`TrainingCollection`); on-policy either
+    way: each batch of ``ppo.frames_per_batch`` frames comes from the current policy, the update runs
+    while no env steps, the next batch starts from the updated weights."""
 
-    Attributes:
-        kind: ``multi_sync``: TorchRL ``MultiSyncCollector``, ``workers`` processes that each step
-            ``ppo.num_envs / workers`` envs (a ``SerialEnv``) through the env-side stages (LLM,
-            grounder, frame stack) with their own copy of the policy, synced before every batch;
-            ``single``: one ``Collector`` in the main process over ``ParallelEnv(ppo.num_envs)`` and
-            the whole stack. Both are on-policy in the same way (:class:`TrainingCollection`).
-        workers: most worker processes of ``multi_sync`` (1..64): it uses the largest divisor of
-            ``ppo.num_envs`` not above it (each worker steps the same number of envs); unused by ``single``.
-    """
-
-    kind: str
-    workers: int
+    kind: str = option("multi_sync", "multi_sync: TorchRL MultiSyncCollector, `workers` processes each stepping "
+                       "num_envs/workers envs (a SerialEnv) with the env-side stages (LLM, grounder, frame stack) and "
+                       "a policy copy synced every batch, distiller + shaped reward in the main process (fastest "
+                       "here, docs/benchmarks.md) | single: one Collector over ParallelEnv(num_envs), the whole stack "
+                       "in the main process (needed for llm.max_calls / llm.max_cost_usd)", choices=COLLECTOR_KINDS)
+    workers: int = option(2, "most multi_sync worker processes: the largest divisor of ppo.num_envs up to it (each "
+                          "worker steps the same number of envs); unused by single", min=1, max=64)
 
     def __post_init__(self):
-        from gapl.config import check_choice, check_int
+        from gapl.config import check_config
 
-        check_choice("collector.kind", self.kind, COLLECTOR_KINDS)
-        check_int("collector.workers", self.workers, min_value=1, max_value=64)
+        check_config(self, "collector")
 
     def workers_for(self, num_envs: int) -> int:
         """The worker processes ``multi_sync`` starts for ``num_envs`` envs: the largest divisor of
@@ -190,16 +248,15 @@ class RewardStages:
     carried across batches), i.e. the keys the ``single`` collection's batches have.
     """
 
-    def __init__(self, cfg: dict[str, Any], distiller, reward_norm, update_reward_norm: bool = True):
+    def __init__(self, cfg, distiller, reward_norm, update_reward_norm: bool = True):
         from gapl.transforms import DistillerTransform, ShapedRewardTransform
 
-        d, preset = cfg["decision"], cfg["preset"]
-        w_llm, w_gro, w_env = preset_weights(preset, d["w_llm"], d["w_gro"], d["w_env"])
-        mode = {"gapl": "distill", "wo_llm": "gro_only", "wo_sim": "llm_only"}[preset]
-        self.distill = DistillerTransform(distiller, alpha=d["alpha"], reward_norm=reward_norm, mode=mode,
-                                          baseline=d["utility_baseline"],
-                                          env_reward_norm=d.get("env_reward_norm", LEGACY_ENV_REWARD_NORM),
-                                          update_norm=update_reward_norm)
+        cfg = run_config(cfg)
+        d, preset = cfg.decision, cfg.preset_spec
+        w_llm, w_gro, w_env = preset.weights(*d.weights)
+        self.distill = DistillerTransform(distiller, alpha=d.alpha, reward_norm=reward_norm,
+                                          mode=preset.distiller_mode, baseline=d.utility_baseline,
+                                          env_reward_norm=d.env_reward_norm, update_norm=update_reward_norm)
         self.shape = ShapedRewardTransform(w_llm=w_llm, w_gro=w_gro, w_env=w_env)
         self._episode = None  # [num_envs, 1] shaped return so far of each env's running episode
 
@@ -250,7 +307,7 @@ class _WorkerEnv:
     stages; its LLM evaluator writes its counters into row ``row`` of the float64 memmap ``counters``
     after every ``evaluate`` (the main process adds them up between batches, when workers are idle)."""
 
-    def __init__(self, cfg: dict[str, Any], grounder_checkpoint, num_envs: int, seed: int | None,
+    def __init__(self, cfg, grounder_checkpoint, num_envs: int, seed: int | None,
                  counters: str | None, row: int, n_rows: int):
         self.cfg, self.grounder_checkpoint, self.num_envs, self.seed = cfg, grounder_checkpoint, num_envs, seed
         self.counters, self.row, self.n_rows = counters, row, n_rows
@@ -262,11 +319,11 @@ class _WorkerEnv:
 
         evaluator = None
         if self.counters is not None:
-            from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+            from gapl.llm.evaluator import LLMEffectEvaluator
 
             table = np.memmap(self.counters, dtype=np.float64, mode="r+", shape=(self.n_rows, len(_counter_fields())))
             # the failure-ratio check runs in the main process over each batch's states (TrainingCollection)
-            evaluator = LLMEffectEvaluator(dataclasses.replace(LLMConfig(**self.cfg["llm"]), max_failure_ratio=1.0))
+            evaluator = LLMEffectEvaluator(dataclasses.replace(self.cfg.llm, max_failure_ratio=1.0))
             evaluate, row = evaluator.evaluate, self.row
 
             def evaluate_and_report(online_data, horizon):
@@ -283,7 +340,7 @@ class _WorkerEnv:
 
 
 class TrainingCollection:
-    """How ``recipes/gapl_ppo.py`` collects its training batches (``collector.kind``).
+    """How the main job collects its training batches (``collector.kind``).
 
     Both kinds are on-policy in the same way: a batch of ``ppo.frames_per_batch`` frames
     (``ppo.num_envs`` envs x ``frames_per_batch / num_envs`` steps) is collected with the current
@@ -305,10 +362,12 @@ class TrainingCollection:
         env: an env with the training specs (``single``: the training env itself).
     """
 
-    def __init__(self, cfg: dict[str, Any], grounder_checkpoint, distiller, reward_norm, evaluator, *,
-                 collector: CollectorConfig, seed: int | None):
+    def __init__(self, cfg, grounder_checkpoint, distiller, reward_norm, evaluator, *,
+                 collector: CollectorConfig | None = None, seed: int | None):
+        cfg = run_config(cfg)
+        collector = collector if collector is not None else cfg.collector
         self.cfg, self.kind, self.evaluator = cfg, collector.kind, evaluator
-        self.num_envs = cfg["ppo"]["num_envs"]
+        self.num_envs = cfg.ppo.num_envs
         self.workers = collector.workers_for(self.num_envs)
         self._collector = None
         self._counters_path = None
@@ -334,7 +393,7 @@ class TrainingCollection:
         # the specs (policy construction) from one env of the env side, built here and never stepped
         self.env = make_gapl_env_from_config(cfg, grounder_checkpoint, None, None, evaluator, num_envs=1,
                                              seed=None, batched="serial", reward_stages=False)
-        if cfg["preset"] != "wo_distiller":
+        if cfg.preset_spec.shapes_reward:
             self.reward_stages = RewardStages(cfg, distiller, reward_norm)
 
     def probe(self):

@@ -16,39 +16,45 @@ import json
 import time
 from pathlib import Path
 
+from gapl.decision.config import MAX_NUM_ENVS, MAX_TOTAL_FRAMES, TrainRunConfig  # noqa: F401  (re-exported)
 
 
+def as_config(cfg: dict | TrainRunConfig) -> TrainRunConfig:
+    """The checked :class:`~gapl.decision.config.TrainRunConfig` of a plain nested dict (as Hydra composes
+    ``recipes/config/gapl_ppo.yaml``; missing keys: the defaults) or of a typed config."""
+    return TrainRunConfig.from_dict(cfg)
 
-def stage_warmup(cfg: dict):
-    from gapl.effects.warmup import WarmupConfig, generate_warmup, load_warmup
 
-    w = cfg["warmup"]
-    wcfg = WarmupConfig(scenario=cfg["scenario"], samples=w["samples"], horizon=w["horizon"],
-                        num_rollouts=w["num_rollouts"], vehicles_count=cfg["env"]["vehicles_count"],
-                        env=dict(cfg["env"]["knobs"]), workers=w["workers"], seed=0, out=w["out"])
-    generate_warmup(wcfg, progress=cfg["progress"])
+def stage_warmup(cfg: dict | TrainRunConfig):
+    """The warm-up data ``(data, meta)`` of ``warmup:`` (generated unless a matching dataset exists)."""
+    from gapl.effects.warmup import generate_warmup, load_warmup
+
+    cfg = as_config(cfg)
+    wcfg = cfg.warmup.config(cfg.scenario, cfg.env)
+    generate_warmup(wcfg, progress=cfg.progress)
     return load_warmup(wcfg.out)
 
 
-def stage_grounder(cfg: dict, data, meta) -> Path:
+def stage_grounder(cfg: dict | TrainRunConfig, data, meta) -> Path:
+    """The grounder checkpoint of ``grounder:`` trained on the warm-up data (reused when its data and config match)."""
     from gapl.envs import FEATURES
     from gapl.grounder.model import GrounderConfig
     from gapl.grounder.train import (
-        GrounderFileError, TrainConfig, effect_metrics, load_grounder, plot_training_curves, predict, save_grounder,
+        GrounderFileError, effect_metrics, load_grounder, plot_training_curves, predict, save_grounder,
         split_by_episode, train_grounder,
     )
     from gapl.locks import DirLock
 
-    g = cfg["grounder"]
-    out = Path(g["out"])
+    cfg = as_config(cfg)
+    out = Path(cfg.grounder.out)
     ckpt = out / "grounder.pt"
-    tcfg = TrainConfig(lr=g["lr"], max_epochs=g["max_epochs"], patience=g["patience"])
+    tcfg = cfg.grounder.config()
 
     def reusable(warn: bool) -> bool:  # a readable grounder.pt of this data and config (a damaged one is retrained)
         if not ckpt.exists():
             return False
         try:
-            _, old = load_grounder(ckpt, scenario=cfg["scenario"], n_vehicles=cfg["env"]["vehicles_count"])
+            _, old = load_grounder(ckpt, scenario=cfg.scenario, n_vehicles=cfg.env.vehicles_count)
         except GrounderFileError as err:
             if warn:
                 import logging
@@ -67,13 +73,13 @@ def stage_grounder(cfg: dict, data, meta) -> Path:
         obs, eff = data["observation"], data["effects"]
         tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
         mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2])
-        model, hist = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, progress=cfg["progress"],
-                                     checkpoint=out / "train_state.pt", resume=cfg["resume"])
+        model, hist = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, progress=cfg.progress,
+                                     checkpoint=out / "train_state.pt", resume=cfg.resume)
         metrics = effect_metrics(predict(model, obs[va]).numpy(), eff[va].numpy())
-        save_grounder(ckpt, model, {"scenario": cfg["scenario"], "features": list(FEATURES),
+        save_grounder(ckpt, model, {"scenario": cfg.scenario, "features": list(FEATURES),
                                     "data_identity": meta["identity"], "data_states": meta["states"],
                                     "train_config": tcfg.__dict__, "val_metrics": metrics})
-        plot_training_curves(hist, out / "curves.png", f"grounder on {cfg['scenario']}")
+        plot_training_curves(hist, out / "curves.png", f"grounder on {cfg.scenario}")
     return ckpt
 
 
@@ -88,7 +94,7 @@ RESUME_STATE_KEYS = ("loss", "distiller", "reward_norm", "optim", "torch_rng", "
 """What a ``checkpoint.pt`` must hold for ``resume=true`` (besides ``actor`` and ``history``, read when present)."""
 
 
-def load_resume_state(cfg: dict, out: Path) -> dict | None:
+def load_resume_state(cfg: TrainRunConfig, out: Path) -> dict | None:
     """The training state ``resume=true`` continues from (``None``: train from scratch), checked
     before any work: a damaged ``checkpoint.pt``/``history.json`` or a checkpoint of another config
     (:func:`gapl.runs.config_differences`) is a ``ConfigError`` naming the file and what to do.
@@ -101,7 +107,7 @@ def load_resume_state(cfg: dict, out: Path) -> dict | None:
     from gapl.runs import RESUME_FIX, config_differences, load_run_checkpoint, read_history
 
     state_path = out / "checkpoint.pt"
-    if not cfg["resume"]:
+    if not cfg.resume:
         return None
     if not state_path.exists():
         logging.getLogger("gapl.gapl_ppo").warning(
@@ -112,7 +118,7 @@ def load_resume_state(cfg: dict, out: Path) -> dict | None:
     if missing:
         raise ConfigError(f"{state_path} is not a complete recipes/gapl_ppo.py checkpoint (missing {missing}): "
                           f"{RESUME_FIX}")
-    diffs = config_differences(state["config"], cfg)
+    diffs = config_differences(state["config"], cfg.to_dict())
     if diffs:
         raise ConfigError(f"resume=true: {state_path} was written with another config (checkpoint -> now: "
                           f"{'; '.join(diffs)}); resume with the checkpoint's values, choose another out=, or run "
@@ -125,27 +131,26 @@ def load_resume_state(cfg: dict, out: Path) -> dict | None:
     return state
 
 
-def stage_train(cfg: dict, ckpt: Path | None, stats, out: Path, stage_times: dict, resume_state: dict | None = None,
+def stage_train(cfg: dict | TrainRunConfig, ckpt: Path | None, stats, out: Path, stage_times: dict, resume_state: dict | None = None,
                 budget=None, logger=None):
     import torch
 
-    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from gapl.decision.pipeline import CollectorConfig, TrainingCollection
+    from gapl.llm.evaluator import LLMEffectEvaluator
+    from gapl.decision.pipeline import TrainingCollection
     from gapl.decision.utility import Distiller, RunningNorm
 
-    p = cfg["ppo"]
-    torch.manual_seed(cfg["seed"])
+    cfg = as_config(cfg)
+    torch.manual_seed(cfg.seed)
     mean, std = stats
     distiller, reward_norm = Distiller(mean, std), RunningNorm()
-    uses_llm = cfg["preset"] in ("gapl", "wo_sim")
-    evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"]), budget=budget) if uses_llm else None
+    evaluator = LLMEffectEvaluator(cfg.llm, budget=budget) if cfg.preset_spec.uses_llm else None
     done_batches = resume_state["batch"] if resume_state else 0
     # a resumed run goes on with new episodes (env seed offset by the batches done), not a replay of the first ones
     # collection: collector.kind (gapl.decision.pipeline.TrainingCollection; both kinds on-policy alike)
-    collection = TrainingCollection(cfg, ckpt, distiller, reward_norm, evaluator, collector=CollectorConfig(
-        **cfg["collector"]), seed=cfg["seed"] + 1_000_003 * done_batches)
+    collection = TrainingCollection(cfg, ckpt, distiller, reward_norm, evaluator, collector=cfg.collector,
+                                    seed=cfg.seed + 1_000_003 * done_batches)
     evaluate_curve = None
-    if cfg["eval"]["every_frames"]:  # learning-curve points (eval.every_frames; gapl.experiments.curves)
+    if cfg.eval.every_frames:  # learning-curve points (eval.every_frames; gapl.experiments.curves)
         def evaluate_curve(actor, batch, frames):
             return curve_point(cfg, ckpt, actor, distiller, reward_norm, batch, frames, budget=budget)
     try:
@@ -200,22 +205,22 @@ def _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_t
     from gapl.transforms import GRO_EFFECTS_KEY, LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY
     from gapl.decision.utility import distiller_loss
 
-    p, d = cfg["ppo"], cfg["decision"]
+    p, d = cfg.ppo, cfg.decision
     uses_llm = evaluator is not None
     env = collection.env
     n_obs = env.observation_spec["observation"].shape[-2:]
-    torch.manual_seed(cfg["seed"])  # the same initial policy for every preset of a seed (fair ablations)
-    actor, critic = make_actor_critic(env.action_spec, p["seq_len"], n_obs[0], n_obs[1], d_model=p["d_model"],
-                                      mask_key=LLM_CANDIDATES_KEY if (d["mask_actions"] and uses_llm) else None)
+    torch.manual_seed(cfg.seed)  # the same initial policy for every preset of a seed (fair ablations)
+    actor, critic = make_actor_critic(env.action_spec, p.seq_len, n_obs[0], n_obs[1], d_model=p.d_model,
+                                      mask_key=LLM_CANDIDATES_KEY if (d.mask_actions and uses_llm) else None)
     with torch.no_grad():
         probe = collection.probe()
         actor(probe)
         critic(probe)
-    loss_mod = ClipPPOLoss(actor, critic, clip_epsilon=p["clip"], entropy_coeff=p["entropy"],
+    loss_mod = ClipPPOLoss(actor, critic, clip_epsilon=p.clip, entropy_coeff=p.entropy,
                            normalize_advantage=True, loss_critic_type="smooth_l1")
-    gae = GAE(gamma=p["gamma"], lmbda=p["lmbda"], value_network=critic, average_gae=False)
-    optim = torch.optim.Adam([{"params": loss_mod.parameters(), "lr": p["lr"]},
-                              {"params": distiller.parameters(), "lr": p["distiller_lr"]}])
+    gae = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=critic, average_gae=False)
+    optim = torch.optim.Adam([{"params": loss_mod.parameters(), "lr": p.lr},
+                              {"params": distiller.parameters(), "lr": p.distiller_lr}])
     state_path = out / "checkpoint.pt"
     start_batch, frames_done, history, curve = 0, 0, [], []
     if resume_state is not None:
@@ -247,16 +252,16 @@ def _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_t
         if frames_done == 0:
             curve = [evaluate_curve(actor, 0, 0)]
         _write(out / "curve.csv", curve_csv_bytes(curve))
-    remaining = p["total_frames"] - frames_done
+    remaining = p.total_frames - frames_done
     if logger is None:
         from gapl.loggers import RunLogger
 
-        logger = RunLogger(cfg.get("logger", "csv"), out)  # logs/ (CSV) + the chosen one (docs/logging.md)
+        logger = RunLogger(cfg.logger, out)  # logs/ (CSV) + the chosen one (docs/logging.md)
     t0 = time.time()
     if remaining > 0:
-        collector = collection.collector(actor, p["frames_per_batch"], remaining)
-        bar = tqdm(total=p["total_frames"], initial=frames_done, unit="frame", desc=f"{cfg['preset']} {cfg['scenario']}",
-                   disable=not cfg["progress"], dynamic_ncols=True)
+        collector = collection.collector(actor, p.frames_per_batch, remaining)
+        bar = tqdm(total=p.total_frames, initial=frames_done, unit="frame", desc=f"{cfg.preset} {cfg.scenario}",
+                   disable=not cfg.progress, dynamic_ncols=True)
         batch_idx = start_batch
         import copy
         import io
@@ -270,7 +275,7 @@ def _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_t
             buf = io.BytesIO()
             torch.save({"loss": loss_mod.state_dict(), "actor": actor.state_dict(), "distiller": distiller.state_dict(),
                         "reward_norm": snap["reward_norm"], "optim": optim.state_dict(), "torch_rng": snap["torch_rng"],
-                        "batch": batch_idx, "frames": frames_done, "config": cfg, "history": history,
+                        "batch": batch_idx, "frames": frames_done, "config": cfg.to_dict(), "history": history,
                         "llm_budget": evaluator.budget.state() if evaluator else None, "curve": curve}, buf)
             _write(state_path, buf.getvalue())  # the history inside: a kill before the next line loses no row
             _write(out / "history.json", json.dumps(history, indent=1).encode())
@@ -284,22 +289,22 @@ def _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_t
                     gae(batch)
                 flat = batch.reshape(-1)
                 stats_ppo, stats_dis = [], []
-                for _ in range(p["epochs"]):
+                for _ in range(p.epochs):
                     perm = torch.randperm(flat.shape[0])
-                    for i in range(0, flat.shape[0], p["minibatch"]):
-                        mb = flat[perm[i : i + p["minibatch"]]]
+                    for i in range(0, flat.shape[0], p.minibatch):
+                        mb = flat[perm[i : i + p.minibatch]]
                         terms = loss_mod(mb)
                         l_ppo = terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]
-                        total = p["lambda_ppo"] * l_ppo
-                        if cfg["preset"] == "gapl":
+                        total = p.lambda_ppo * l_ppo
+                        if cfg.preset_spec.trains_distiller:
                             mask = mb[LLM_CANDIDATES_KEY] & mb[LLM_VALID_KEY].unsqueeze(-1)
                             l_dis = distiller_loss(distiller, mb[LLM_EFFECTS_KEY], mb[GRO_EFFECTS_KEY], mask)
-                            total = total + p["lambda_dis"] * l_dis
+                            total = total + p.lambda_dis * l_dis
                             stats_dis.append(float(l_dis.detach()))
                         optim.zero_grad()
                         total.backward()
                         torch.nn.utils.clip_grad_norm_(list(loss_mod.parameters()) + list(distiller.parameters()),
-                                                       p["max_grad_norm"])
+                                                       p.max_grad_norm)
                         optim.step()
                         stats_ppo.append(float(l_ppo.detach()))
                 shaped = _summary_of(batch, "episode_reward")
@@ -316,10 +321,10 @@ def _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_t
                 bar.update(batch.numel())
                 bar.set_postfix(ret_env=row["episode_return_env"], ret_shaped=row["episode_return_shaped"])
                 snap = {"reward_norm": copy.deepcopy(reward_norm.state_dict()), "torch_rng": torch.get_rng_state()}
-                point = evaluate_curve is not None and curve_due(frames_done, cfg["eval"]["every_frames"])
+                point = evaluate_curve is not None and curve_due(frames_done, cfg.eval.every_frames)
                 if point:  # evaluate the current deterministic policy (own env, training's RNG untouched)
                     curve.append(evaluate_curve(actor, batch_idx, frames_done))
-                if batch_idx % cfg["checkpoint_every"] == 0 or frames_done >= p["total_frames"] or point:
+                if batch_idx % cfg.checkpoint_every == 0 or frames_done >= p.total_frames or point:
                     save_checkpoint()  # every curve row is in a checkpoint before it is in curve.csv
                 if point:
                     _write(out / "curve.csv", curve_csv_bytes(curve))
@@ -361,16 +366,16 @@ def _driving(episodes: list[dict]) -> dict:
     return driving_summary(episodes)
 
 
-def stage_eval(cfg: dict, ckpt, actor, distiller, reward_norm, budget=None):
+def stage_eval(cfg: TrainRunConfig, ckpt, actor, distiller, reward_norm, budget=None):
     """The final evaluation: ``eval.episodes`` deterministic episodes of one env seeded with ``10_000 + seed``
     (each episode continues that env's random stream)."""
-    if cfg["eval"]["episodes"] == 0:
+    if cfg.eval.episodes == 0:
         return [], None
-    return evaluate_policy(cfg, ckpt, actor, distiller, reward_norm, episodes=cfg["eval"]["episodes"],
-                           seed=10_000 + cfg["seed"], budget=budget)
+    return evaluate_policy(cfg, ckpt, actor, distiller, reward_norm, episodes=cfg.eval.episodes,
+                           seed=10_000 + cfg.seed, budget=budget)
 
 
-def curve_point(cfg: dict, ckpt, actor, distiller, reward_norm, batch: int, frames: int, budget=None) -> dict:
+def curve_point(cfg: TrainRunConfig, ckpt, actor, distiller, reward_norm, batch: int, frames: int, budget=None) -> dict:
     """One learning-curve row (:func:`gapl.experiments.curves.curve_row`): the current deterministic policy on the
     ``eval.curve_episodes`` fixed episodes (env seeds :func:`gapl.experiments.curves.curve_env_seeds`, disjoint from
     training's), by the final evaluation's code. Training's random streams (torch, numpy, ``random``)
@@ -386,14 +391,14 @@ def curve_point(cfg: dict, ckpt, actor, distiller, reward_norm, batch: int, fram
     try:
         with torch.random.fork_rng(devices=[]):
             episodes, _ = evaluate_policy(cfg, ckpt, actor, distiller, reward_norm, budget=budget,
-                                          env_seeds=curve_env_seeds(cfg["eval"]["curve_episodes"]))
+                                          env_seeds=curve_env_seeds(cfg.eval.curve_episodes))
     finally:
         np.random.set_state(np_state)
         random.setstate(py_state)
     return curve_row(batch, frames, episodes)
 
 
-def evaluate_policy(cfg: dict, ckpt, actor, distiller, reward_norm, *, episodes: int | None = None,
+def evaluate_policy(cfg: TrainRunConfig, ckpt, actor, distiller, reward_norm, *, episodes: int | None = None,
                     seed: int | None = None, env_seeds: list[int] | None = None, budget=None):
     """``(episode records, LLM counters)`` of the deterministic ``actor`` on a fresh one-env stack of the
     run's preset (``Nor(r_env)`` frozen): ``episodes`` episodes of an env seeded once with ``seed``, or
@@ -401,12 +406,11 @@ def evaluate_policy(cfg: dict, ckpt, actor, distiller, reward_norm, *, episodes:
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+    from gapl.llm.evaluator import LLMEffectEvaluator
     from gapl.evaluation.metrics import driving_metrics, goal_reached, route_reference
     from gapl.decision.pipeline import make_gapl_env_from_config
 
-    uses_llm = cfg["preset"] in ("gapl", "wo_sim")
-    evaluator = LLMEffectEvaluator(LLMConfig(**cfg["llm"]), budget=budget) if uses_llm else None
+    evaluator = LLMEffectEvaluator(cfg.llm, budget=budget) if cfg.preset_spec.uses_llm else None
     env = make_gapl_env_from_config(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=1, seed=seed,
                                     update_reward_norm=False)
     env.eval()
@@ -415,7 +419,7 @@ def evaluate_policy(cfg: dict, ckpt, actor, distiller, reward_norm, *, episodes:
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for reset_kwargs in resets:
             td0 = env.reset(**reset_kwargs)
-            reference = route_reference(env, cfg["scenario"])  # the state right after this episode's reset
+            reference = route_reference(env, cfg.scenario)  # the state right after this episode's reset
             td = env.rollout(10_000, actor, break_when_any_done=True, auto_reset=False, tensordict=td0)
             last = td[-1]["next"]
             crashed = bool(last["crashed"].item())
@@ -426,10 +430,10 @@ def evaluate_policy(cfg: dict, ckpt, actor, distiller, reward_norm, *, episodes:
                 "return_env": float(last["gapl", "episode_env_reward"].item()) if ("gapl", "episode_env_reward")
                 in last.keys(True) else float(last["episode_reward"].item()),
                 # success, progress, speed, actions (gapl.evaluation.metrics.driving_metrics; docs/metrics.md)
-                **driving_metrics(cfg["scenario"], reference, trajectory.double().numpy(),
+                **driving_metrics(cfg.scenario, reference, trajectory.double().numpy(),
                                   td["action"].reshape(-1).tolist(), crashed=crashed,
                                   truncated=bool(last["truncated"].item()),
-                                  arrived=goal_reached(env, cfg["scenario"], reference)),
+                                  arrived=goal_reached(env, cfg.scenario, reference)),
             })
     env.close()
     counters = evaluator.counters.as_dict() if evaluator else None
@@ -438,91 +442,16 @@ def evaluate_policy(cfg: dict, ckpt, actor, distiller, reward_norm, *, episodes:
     return episodes, counters
 
 
-MAX_NUM_ENVS = 64
-"""Upper bound of ``ppo.num_envs``: one process per env (``ParallelEnv``); more only thrashes a machine."""
-
-MAX_TOTAL_FRAMES = 1_000_000_000
-"""Upper bound of ``ppo.total_frames`` (1e9: years of collection at this pipeline's tens of frames per second)."""
-
-
-def validate(cfg: dict):
-    """Check every value of the config before any work; returns the ``LLMConfig``.
+def validate(cfg: dict | TrainRunConfig) -> TrainRunConfig:
+    """The checked config (:meth:`TrainRunConfig.from_dict`: every field by its declaration, then the
+    rules about combinations), and the logger's optional package, before any work.
 
     Each error names the field and the allowed values (``gapl.config.ConfigError``)."""
-    from gapl.config import ConfigError, check_choice, check_float, check_int
-    from gapl.grounder.train import TrainConfig
-    from gapl.llm.evaluator import LLMConfig
-    from gapl.decision.pipeline import PRESETS, preset_weights
-    from gapl.transforms import DistillerTransform
-    from gapl.decision.utility import UTILITY_BASELINES
-    from gapl.effects.warmup import WarmupConfig
-
-    check_choice("preset", cfg["preset"], PRESETS)
-    check_choice("resume", cfg["resume"], (True, False))
-    check_choice("progress", cfg["progress"], (True, False))
-    check_int("seed", cfg["seed"], min_value=0)
-    check_int("checkpoint_every", cfg["checkpoint_every"], min_value=1)
-    w = cfg["warmup"]
-    WarmupConfig(scenario=cfg["scenario"], samples=w["samples"], horizon=w["horizon"], num_rollouts=w["num_rollouts"],
-                 vehicles_count=cfg["env"]["vehicles_count"], env=dict(cfg["env"]["knobs"]), workers=w["workers"],
-                 seed=0, out=w["out"])
-    g = cfg["grounder"]
-    TrainConfig(lr=g["lr"], max_epochs=g["max_epochs"], patience=g["patience"])
-    d = cfg["decision"]
-    check_float("decision.alpha", d["alpha"], min_value=0.0, max_value=1.0)
-    check_choice("decision.utility_baseline", d["utility_baseline"], UTILITY_BASELINES)
-    check_choice("decision.env_reward_norm", d["env_reward_norm"], DistillerTransform.ENV_REWARD_NORMS)
-    for key in ("w_llm", "w_gro", "w_env"):
-        check_float(f"decision.{key}", d[key], min_value=0.0, max_value=1.0)
-    preset_weights(cfg["preset"], d["w_llm"], d["w_gro"], d["w_env"])
-    check_int("decision.top_n", d["top_n"], min_value=1, max_value=5)
-    check_choice("decision.mask_actions", d["mask_actions"], (True, False))
-    p = cfg["ppo"]
-    for key, lo in (("frames_per_batch", 1), ("epochs", 1), ("minibatch", 1), ("seq_len", 1), ("d_model", 8)):
-        check_int(f"ppo.{key}", p[key], min_value=lo)
-    check_int("ppo.num_envs", p["num_envs"], min_value=1, max_value=MAX_NUM_ENVS)
-    check_int("ppo.total_frames", p["total_frames"], min_value=1, max_value=MAX_TOTAL_FRAMES)
-    for key in ("gamma", "lmbda"):
-        check_float(f"ppo.{key}", p[key], min_value=0.0, max_value=1.0)
-    for key, hi in (("clip", 1.0), ("entropy", 10.0), ("lr", 1.0), ("distiller_lr", 1.0), ("lambda_ppo", 100.0),
-                    ("lambda_dis", 100.0), ("max_grad_norm", 1e6)):
-        check_float(f"ppo.{key}", p[key], min_value=0.0, max_value=hi)
-    if p["frames_per_batch"] % p["num_envs"]:
-        raise ConfigError(f"ppo.frames_per_batch={p['frames_per_batch']} must be a multiple of "
-                          f"ppo.num_envs={p['num_envs']}")
-    if p["d_model"] % 4:
-        raise ConfigError(f"ppo.d_model={p['d_model']} must be a multiple of 4 (the attention heads)")
-    check_int("eval.episodes", cfg["eval"]["episodes"], min_value=0)  # 0: no evaluation stage
-    from gapl.experiments.curves import check_curve_settings
-
-    check_curve_settings(cfg["eval"]["every_frames"], cfg["eval"]["curve_episodes"], p["frames_per_batch"])
-    _validate_collector(cfg)
-    check_choice("eval.video", cfg["eval"].get("video", False), (True, False))
-    check_int("eval.video_episodes", cfg["eval"].get("video_episodes", 1), min_value=1)
     from gapl.loggers import check_logger
 
-    check_logger(cfg.get("logger", "csv"))  # a missing optional package stops here, before any work
-    llm_cfg = LLMConfig(**cfg["llm"])
-    if (llm_cfg.max_calls is not None or llm_cfg.max_cost_usd is not None) \
-            and (cfg.get("collector") or {}).get("kind", "single") != "single":
-        raise ConfigError("llm.max_calls / llm.max_cost_usd need collector.kind=single (the LLM budget is kept in "
-                          "the main process; worker processes would each have their own)")
-    return llm_cfg
-
-
-def _validate_collector(cfg: dict) -> None:
-    """``collector:`` (gapl.decision.pipeline.CollectorConfig), also against the LLM budget caps."""
-    from gapl.config import ConfigError, check_keys
-    from gapl.decision.pipeline import CollectorConfig
-
-    check_keys("collector", cfg["collector"], ("kind", "workers"))
-    col = CollectorConfig(**cfg["collector"])
-    llm = cfg["llm"]
-    caps = [k for k in ("max_calls", "max_cost_usd") if llm.get(k) is not None]
-    if col.kind == "multi_sync" and cfg["preset"] in ("gapl", "wo_sim") and caps:
-        raise ConfigError(f"llm.{caps[0]}={llm[caps[0]]!r} needs collector.kind=single: with collector.kind=multi_sync "
-                          "the LLM calls happen in the worker processes, where the run's budget is not enforced; "
-                          "allowed: collector.kind=single with a cap, or no cap (null)")
+    cfg = as_config(cfg)
+    check_logger(cfg.logger)  # a missing optional package stops here, before any work
+    return cfg
 
 
 STORAGE_ERRNOS = frozenset({"ENOSPC", "EDQUOT", "EROFS", "EACCES", "EPERM", "ENOTDIR", "EISDIR", "EEXIST", "EFBIG"})
@@ -551,25 +480,27 @@ def lock_run_dir(out: Path):
                           f"{': ' + str(err.filename) if err.filename else ''}); choose a writable directory") from None
 
 
-def run(cfg: dict) -> dict:
-    """The whole job in the run directory ``cfg["out"]``, locked for its duration (one run per ``out=``);
-    returns the summary. Every error a user can act on is a ``ConfigError`` (``error: ...``, exit 2)."""
+def run(cfg: dict | TrainRunConfig) -> dict:
+    """The whole job in the run directory ``out``, locked for its duration (one run per ``out=``);
+    returns the summary. ``cfg``: a :class:`TrainRunConfig` or the plain nested dict Hydra composes from
+    ``recipes/config/gapl_ppo.yaml``. Every error a user can act on is a ``ConfigError``
+    (``error: ...``, exit 2)."""
     import errno as _errno
 
     from gapl.config import ConfigError
     from gapl.io import remove_stale_temps
 
-    llm_cfg = validate(cfg)
-    if cfg["preset"] in ("gapl", "wo_sim"):  # the LLM cache and (hosted models) one request, before any work
+    cfg = validate(cfg)
+    if cfg.preset_spec.uses_llm:  # the LLM cache and (hosted models) one request, before any work
         from gapl.llm.evaluator import check_provider
 
-        check_provider(llm_cfg)
-    out = Path(cfg["out"])
+        check_provider(cfg.llm)
+    out = Path(cfg.out)
     lock = lock_run_dir(out)
     try:
         for name in ("checkpoint.pt", "history.json", "summary.json"):
             remove_stale_temps(out / name)  # left by a kill during a write; no other writer while we hold the lock
-        return _run_locked(cfg, llm_cfg, out, load_resume_state(cfg, out))
+        return _run_locked(cfg, out, load_resume_state(cfg, out))
     except OSError as err:
         if _errno.errorcode.get(err.errno) not in STORAGE_ERRNOS:
             raise
@@ -579,7 +510,7 @@ def run(cfg: dict) -> dict:
         lock.release()
 
 
-def _run_locked(cfg: dict, llm_cfg, out: Path, resume_state: dict | None) -> dict:
+def _run_locked(cfg: TrainRunConfig, out: Path, resume_state: dict | None) -> dict:
     import torch
 
     from gapl.io import atomic_write_json
@@ -591,14 +522,15 @@ def _run_locked(cfg: dict, llm_cfg, out: Path, resume_state: dict | None) -> dic
     flat = torch.as_tensor(data["effects"].numpy()).reshape(-1, 4)
     stats = (flat.mean(0), flat.std(0).clamp_min(1e-6))
     t = time.time()
-    ckpt = stage_grounder(cfg, data, meta) if cfg["preset"] in ("gapl", "wo_llm") else None
+    ckpt = stage_grounder(cfg, data, meta) if cfg.preset_spec.uses_grounder else None
     times["grounder_s"] = round(time.time() - t, 1)
     from gapl.llm.evaluator import LLMBudget
     from gapl.loggers import RunLogger
 
     spent = (resume_state or {}).get("llm_budget") or {}  # a resumed run counts what the runs before it spent
+    llm_cfg, uses_llm = cfg.llm, cfg.preset_spec.uses_llm
     budget = LLMBudget.from_config(llm_cfg, spent_calls=spent.get("calls", 0), spent_cost_usd=spent.get("cost_usd", 0.0))
-    logger = RunLogger(cfg.get("logger", "csv"), out)  # logs/ (CSV) + the chosen one (docs/logging.md)
+    logger = RunLogger(cfg.logger, out)  # logs/ (CSV) + the chosen one (docs/logging.md)
     try:
         actor, distiller, reward_norm, history, train_llm = stage_train(cfg, ckpt, stats, out, times, resume_state,
                                                                         budget=budget, logger=logger)
@@ -612,19 +544,19 @@ def _run_locked(cfg: dict, llm_cfg, out: Path, resume_state: dict | None) -> dic
                         "eval_return_shaped": sum(e["return_shaped"] for e in episodes) / n},
                        step=history[-1]["frames"] if history else 0)
         videos = []
-        if cfg["eval"].get("video", False):  # MP4 + GIF of the saved policy, effects panel (gapl.video)
+        if cfg.eval.video:  # MP4 + GIF of the saved policy, effects panel (gapl.video)
             from gapl.video import record_policy_videos
 
             videos = record_policy_videos(out / "checkpoint.pt", out / "videos",
-                                          episodes=cfg["eval"].get("video_episodes", 1),
-                                          llm_config=llm_cfg if cfg["preset"] in ("gapl", "wo_sim") else None,
+                                          episodes=cfg.eval.video_episodes,
+                                          llm_config=llm_cfg if uses_llm else None,
                                           budget=budget)
         times["eval_s"] = round(time.time() - t, 1)
     finally:
         logger.close()
     summary = {
-        "scenario": cfg["scenario"], "preset": cfg["preset"], "seed": cfg["seed"],
-        "llm_backend": llm_cfg.backend if cfg["preset"] in ("gapl", "wo_sim") else None,
+        "scenario": cfg.scenario, "preset": cfg.preset, "seed": cfg.seed,
+        "llm_backend": llm_cfg.backend if uses_llm else None,
         "frames": history[-1]["frames"] if history else 0,
         "eval_episodes": n,
         "collision_rate": sum(e["crashed"] for e in episodes) / n if n else None,

@@ -24,6 +24,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from gapl.decision.utility import DISTILLER_ALPHA, ENV_REWARD_NORMS, SHAPED_REWARD_WEIGHTS
 from gapl.grounder.transform import GRO_EFFECTS_KEY
 from gapl.llm.transform import LLM_EFFECTS_KEY, LLM_VALID_KEY
 
@@ -48,11 +49,11 @@ class DistillerTransform(Transform):
 
     Args:
         distiller: a :class:`gapl.decision.utility.Distiller` (trained jointly with PPO; used here without grad).
-        alpha: distiller weight (paper 0.9).
+        alpha: distiller weight (:data:`gapl.decision.utility.DISTILLER_ALPHA`).
         reward_norm: a :class:`gapl.decision.utility.RunningNorm` for ``Nor(r_env)``.
         env_reward_norm: ``"running"``: ``Nor(r_env)`` standardises with ``reward_norm``'s running
-            statistics; ``"none"``: the raw ``r_env`` (what every run made before 2026-12-15 got,
-            because of the pitfall below).
+            statistics; ``"none"``: the raw ``r_env`` (what the pitfall below amounts to; stored run
+            configs without the key read as ``"none"``, ``gapl.decision.pipeline.LEGACY_ENV_REWARD_NORM``).
         update_norm: update ``reward_norm`` with every step's env reward (training); ``False``
             freezes it (evaluation, shaped-return replays). An explicit switch, not ``self.training``:
             TorchRL's ``TransformedEnv`` puts its transforms in eval mode when it is built, so a
@@ -60,10 +61,11 @@ class DistillerTransform(Transform):
     """
 
     MODES = ("distill", "llm_only", "gro_only")
-    ENV_REWARD_NORMS = ("running", "none")
+    ENV_REWARD_NORMS = ENV_REWARD_NORMS
 
-    def __init__(self, distiller, alpha: float = 0.9, reward_norm=None, weights=None, mode: str = "distill",
-                 baseline: str = "actions", env_reward_norm: str = "running", update_norm: bool = True):
+    def __init__(self, distiller, alpha: float = DISTILLER_ALPHA, reward_norm=None, weights=None,
+                 mode: str = "distill", baseline: str = "actions", env_reward_norm: str = "running",
+                 update_norm: bool = True):
         from gapl.config import check_choice, check_float
         from gapl.decision.utility import UTILITY_BASELINES, UTILITY_WEIGHTS, RunningNorm
 
@@ -120,10 +122,12 @@ class DistillerTransform(Transform):
 
 
 class ShapedRewardTransform(Transform):
-    """``reward = w_env r_env + w_llm u_llm + w_gro u_gro`` (paper Eq. shaped reward; Appendix F's best
-    default (w_llm, w_gro, w_env) = (0.3, 0.6, 0.1)); the raw reward is kept under ``("gapl", "env_reward")``."""
+    """``reward = w_env r_env + w_llm u_llm + w_gro u_gro`` (paper Eq. shaped reward; default weights:
+    Appendix F's best, :data:`gapl.decision.utility.SHAPED_REWARD_WEIGHTS`); the raw reward is kept under
+    ``("gapl", "env_reward")``."""
 
-    def __init__(self, w_llm: float = 0.3, w_gro: float = 0.6, w_env: float = 0.1):
+    def __init__(self, w_llm: float = SHAPED_REWARD_WEIGHTS[0], w_gro: float = SHAPED_REWARD_WEIGHTS[1],
+                 w_env: float = SHAPED_REWARD_WEIGHTS[2]):
         from gapl.config import ConfigError, check_float
 
         super().__init__(in_keys=["reward", U_LLM_KEY, U_GRO_KEY], out_keys=["reward", ENV_REWARD_KEY])

@@ -34,6 +34,15 @@ UTILITY_WEIGHTS = (20.0, 0.3, 0.2)
 UTILITY_BASELINES = ("actions", "none")
 """How the executed action's utility is referenced (module docstring): ``actions`` or ``none``."""
 
+ENV_REWARD_NORMS = ("running", "none")
+"""``Nor(r_env)`` in the utilities: ``running`` (:class:`RunningNorm`'s statistics) or ``none`` (the raw reward)."""
+
+DISTILLER_ALPHA = 0.9
+"""alpha, the distiller weight in ``u = alpha psi(...) + (1 - alpha) Nor(r_env)`` (paper)."""
+
+SHAPED_REWARD_WEIGHTS = (0.3, 0.6, 0.1)
+"""``(w_llm, w_gro, w_env)`` of the shaped reward ``w_env r_env + w_llm u_llm + w_gro u_gro`` (Appendix F, best)."""
+
 
 def psi(effects: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, weights=UTILITY_WEIGHTS) -> torch.Tensor:
     """Utility of effect vectors ``[..., 4]`` -> ``[...]`` (see the module docstring)."""

@@ -223,7 +223,9 @@ def compose_main(overrides: dict[str, Any]) -> dict[str, Any]:
     Hydra's global state: the values a run of these overrides gets."""
     from omegaconf import OmegaConf
 
-    base = OmegaConf.load(ROOT / "recipes" / "config" / "gapl_ppo.yaml")
+    from gapl.config import load_recipe_config
+
+    base = load_recipe_config(ROOT / "recipes" / "config" / "gapl_ppo.yaml")  # schema defaults + the YAML
     base.pop("hydra", None)
     OmegaConf.set_struct(base, True)
     try:
