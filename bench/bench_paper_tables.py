@@ -8,7 +8,8 @@ Table 1 on merge with GAPL, plain PPO, IDM/MOBIL and random, 1 seed; training wi
 (10 vehicles), ``--episodes`` evaluation episodes, and every evaluation scored for its shaped return.
 That is 1 artifact + 2 training + 4 evaluation + 4 score cells. The order of the two configurations
 alternates over ``--repeats``. The printed ratio is what ``estimate.parallel_speedup`` in
-``recipes/config/paper_tables.yaml`` assumes (1.5). Machine-dependent: the 2 cores here.
+``recipes/config/paper_tables.yaml`` assumes (1.4). Machine-dependent: the 2 cores here. The pool it
+measures: :func:`gapl.experiments.runner.execute`.
 """
 
 from __future__ import annotations

@@ -260,22 +260,18 @@ def test_recompute_refuses_progress_when_the_reset_does_not_match_the_record():
 
 
 def test_paper_tables_recompute_old_cells_and_show_na_where_they_cannot(tmp_path):
-    import importlib.util
-    import sys
     from pathlib import Path
 
     from omegaconf import OmegaConf
 
+    from gapl.experiments import plan, results
+
     root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("paper_tables_driving", root / "recipes" / "paper_tables.py")
-    pt = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = pt
-    spec.loader.exec_module(pt)
     tmp = tmp_path
     cfg = OmegaConf.load(root / "recipes" / "config" / "paper_tables.yaml")
     cfg.pop("hydra")
     cfg.budget, cfg.runs, cfg.artifacts, cfg.out = "tiny", str(tmp / "runs"), str(tmp / "art"), str(tmp / "out")
-    cells, tables = pt.make_plan(OmegaConf.to_container(cfg, resolve=True))
+    cells, tables = plan.make_plan(OmegaConf.to_container(cfg, resolve=True))
     entry = next(e for e in tables["table1"] if e["method"] == "idm_mobil")
     cell = cells[entry["evals"][0]]
     assert cell.meta["scenario"] == "merge"
@@ -286,15 +282,15 @@ def test_paper_tables_recompute_old_cells_and_show_na_where_they_cannot(tmp_path
     (cell.dir / "episodes.jsonl").write_text(json.dumps(old) + "\n")
     old_result = {"per_seed": {str(old["seed"]): {"crashed": 1.0, "ade": 1.0, "fde": 1.0, "env_return": 1.0}}}
     (cell.dir / "result.json").write_text(json.dumps({"wall_s": 1.0, "result": old_result}))
-    assert pt.per_seed_values(cells, entry, "success") == [0.0]
-    assert pt.per_seed_values(cells, entry, "progress") == [pytest.approx(rec.progress, abs=1e-3)]
-    assert pt.per_seed_values(cells, entry, "mean_speed") == [pytest.approx(rec.mean_speed, abs=1e-3)]
-    stats = pt.entry_stats(cells, entry)
+    assert results.per_seed_values(cells, entry, "success") == [0.0]
+    assert results.per_seed_values(cells, entry, "progress") == [pytest.approx(rec.progress, abs=1e-3)]
+    assert results.per_seed_values(cells, entry, "mean_speed") == [pytest.approx(rec.mean_speed, abs=1e-3)]
+    stats = results.entry_stats(cells, entry)
     assert stats["entropy"]["modal"] == "FASTER" and stats["entropy"]["modal_share"] == 1.0
-    assert pt._cell_text(stats["entropy"], "entropy") == "0.00 (n=1) (FASTER 100 %)"
+    assert results.cell_text(stats["entropy"], "entropy") == "0.00 (n=1) (FASTER 100 %)"
     # without episodes.jsonl the fields are n/a, and the table still renders
     (cell.dir / "episodes.jsonl").unlink()
-    pt._RECOMPUTED.clear()
-    stats = pt.entry_stats(cells, entry)
-    assert stats["success"]["mean"] is None and pt._cell_text(stats["success"], "success") == "n/a"
+    results.clear_recomputed()
+    stats = results.entry_stats(cells, entry)
+    assert stats["success"]["mean"] is None and results.cell_text(stats["success"], "success") == "n/a"
     assert stats["cr"]["mean"] == 1.0

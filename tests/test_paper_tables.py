@@ -1,6 +1,6 @@
-"""recipes/paper_tables.py: plan, config errors, the report on fake results, the tiny budget end to end."""
+"""gapl.experiments (plan, runner, report) and recipes/paper_tables.py: the plan, config errors, the report on
+fake results, the command line (dry run, the tiny budget end to end)."""
 
-import importlib.util
 import json
 import math
 import subprocess
@@ -13,16 +13,9 @@ from omegaconf import OmegaConf
 from scipy import stats
 
 from gapl.config import ConfigError
+from gapl.experiments import paper_tables, plan, report, runner
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def recipe():
-    spec = importlib.util.spec_from_file_location("paper_tables_under_test", ROOT / "recipes" / "paper_tables.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up while the class is created
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def config(tmp_path, **budget_changes):
@@ -48,11 +41,10 @@ def cli(tmp_path, *extra):
 
 
 def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
-    pt = recipe()
     cfg = config(tmp_path)
     cfg["budget"] = "small"
-    pt.validate(cfg)
-    cells, tables = pt.make_plan(cfg)
+    plan.validate(cfg)
+    cells, tables = plan.make_plan(cfg)
     # the GAPL highway run of seed 0 is one cell for Tables 1 and 2, Fig. 3 at L = 10 and App. F's blue
     t1 = next(e for e in tables["table1"] if e["scenario"] == "highway" and e["method"] == "gapl")
     t2 = next(e for e in tables["table2"] if e["scenario"] == "highway" and e["preset"] == "gapl")
@@ -77,7 +69,7 @@ def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
             assert c.config["ppo"]["total_frames"] == 2048 and c.config["resume"] is True
         if c.kind == "eval" and c.meta["train"]:
             assert c.deps == (c.meta["train"],) and c.config["checkpoint"].endswith("checkpoint.pt")
-    keys = pt.needed(cells, tables, list(pt.TABLES))
+    keys = plan.needed(cells, tables, list(plan.TABLES))
     kinds = [cells[k].kind for k in keys]
     assert kinds == sorted(kinds, key=["artifact", "train", "eval", "score"].index)
     # Table 1's shaped return: seed s of every method scored by the GAPL run of the same scenario and seed s
@@ -89,14 +81,14 @@ def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
             assert cells[sc].config["checkpoint"] == str(cells[run].dir / "checkpoint.pt")
             assert cells[sc].config["episodes"] == str(cells[ev].dir / "episodes.jsonl")
     assert not any("scores" in e for t in ("table2", "table3", "fig3", "appf") for e in tables[t])
-    est = pt.estimate(cells, keys, cfg)
+    est = plan.estimate(cells, keys, cfg)
     assert est["to_run"] == len(keys) == len(cells)
     assert est["serial_s"] == pytest.approx(sum(est[f"{k}_s"] for k in ("artifact", "train", "eval", "score")))
     assert est["wall_s"] == pytest.approx(est["serial_s"] / cfg["estimate"]["parallel_speedup"])
     # the 2-hour goal: the model says ~1.5 h; the measured run is in docs/paper_tables.md
     assert est["wall_s"] < 1.75 * 3600, est
     # only Table 4: Table 1's evaluations of its scenarios and what they need, nothing else
-    t4 = pt.needed(cells, tables, ["table4"])
+    t4 = plan.needed(cells, tables, ["table4"])
     assert all(cells[k].meta["scenario"] in ("roundabout", "intersection") for k in t4)
     assert not any(cells[k].kind == "train" and cells[k].meta["preset"] in ("wo_llm",) for k in t4)
 
@@ -108,6 +100,7 @@ def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
     ("budgets.tiny.table1.methods=[gapl,cadet]", "budgets.tiny.table1.methods[]='cadet' is not allowed"),
     ("budgets.tiny.table4.scenarios=[highway]", "must be one of Table 1's scenarios"),
     ("weight_configs.red=[0.5,0.5,0.5]", "must sum to 1"),
+    ("~weight_configs.blue", "weight_configs lacks 'blue'"),
     ("+budgets.tiny.train_overrides.ppo.nope=1", "recipes/gapl_ppo.py has no config field 'ppo.nope'"),
 ])
 def test_config_errors_before_any_work(tmp_path, override, match):
@@ -116,18 +109,37 @@ def test_config_errors_before_any_work(tmp_path, override, match):
     assert not (tmp_path / "runs").exists() and not (tmp_path / "art").exists()
 
 
+def test_dry_run_prints_the_plan_and_every_command_and_runs_nothing(tmp_path):
+    res = subprocess.run(cli(tmp_path, "dry_run=true"), cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = res.stdout.splitlines()
+    assert lines[0].startswith("paper_tables budget=tiny tables=['table1', 'table2', 'table3', 'fig3', 'appf', "
+                               "'table4']: 10 cells, 10 to run (estimated ")
+    cells = [line for line in lines[1:] if line.startswith("  todo ")]
+    assert len(cells) == len(lines) - 1 == 10
+    kinds = [line.split()[1].split("/")[0] for line in cells]
+    assert kinds == sorted(kinds, key=["artifact", "train", "eval", "score"].index)
+    assert all("python recipes/" in line for line in cells)
+    assert "warm-up and grounder stages only" in cells[0]
+    assert any(" python recipes/shaped_return.py episodes=" in line for line in cells)
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "art").exists() and not (tmp_path / "out").exists()
+    # one table: only what it reads
+    res = subprocess.run(cli(tmp_path, "dry_run=true", "tables=[table3]"), cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0 and "tables=['table3']" in res.stdout and "score/" not in res.stdout, res.stderr[-2000:]
+
+
 def test_a_cell_made_with_another_config_is_refused(tmp_path):
-    pt = recipe()
     cfg = config(tmp_path)
-    cells, tables = pt.make_plan(cfg)
-    keys = pt.needed(cells, tables, ["table1"])
+    cells, tables = plan.make_plan(cfg)
+    keys = plan.needed(cells, tables, ["table1"])
     cell = next(cells[k] for k in keys if cells[k].kind == "train")
     cell.dir.mkdir(parents=True)
     other = json.loads(json.dumps(cell.config))
     other["ppo"]["lr"] = 1.0
     (cell.dir / "cell.json").write_text(json.dumps({"config": other}))
     with pytest.raises(ConfigError, match=r"another config \(fields \['ppo.lr'\] differ\)"):
-        pt.check_existing(cells, keys)
+        plan.check_existing(cells, keys)
     # a cell made before an option existed is the same job when that option is null (off) now
     ev = next(cells[k] for k in keys if cells[k].kind == "eval")
     ev.dir.mkdir(parents=True)
@@ -136,20 +148,19 @@ def test_a_cell_made_with_another_config_is_refused(tmp_path):
     (ev.dir / "cell.json").write_text(json.dumps({"config": old}))
     other["ppo"]["lr"] = cell.config["ppo"]["lr"]
     (cell.dir / "cell.json").write_text(json.dumps({"config": other}))
-    pt.check_existing(cells, keys)
+    plan.check_existing(cells, keys)
     old["shaped_from"] = "some/checkpoint.pt"  # but not when it was set
     (ev.dir / "cell.json").write_text(json.dumps({"config": old}))
     with pytest.raises(ConfigError, match=r"fields \['shaped_from'\] differ"):
-        pt.check_existing(cells, keys)
+        plan.check_existing(cells, keys)
     old["shaped_from"] = None
     (ev.dir / "cell.json").write_text(json.dumps({"config": old}))
 
 
 def test_a_training_cell_from_before_env_reward_norm_is_reused_only_as_none(tmp_path):
     """Cells made before decision.env_reward_norm existed trained with the raw r_env (docs/decision.md)."""
-    pt = recipe()
-    cells, tables = pt.make_plan(config(tmp_path))
-    keys = pt.needed(cells, tables, ["table1"])
+    cells, tables = plan.make_plan(config(tmp_path))
+    keys = plan.needed(cells, tables, ["table1"])
     train = next(cells[k] for k in keys if cells[k].kind == "train")
     art = next(cells[k] for k in keys if cells[k].kind == "artifact")
     for c in (train, art):
@@ -160,26 +171,25 @@ def test_a_training_cell_from_before_env_reward_norm_is_reused_only_as_none(tmp_
     # only the training cell is refused (an artifact depends on its warm-up and grounder fields only)
     with pytest.raises(ConfigError, match=r"train/merge/gapl.*\['decision.env_reward_norm'\] differ.*"
                                           r"train_overrides.decision.env_reward_norm=none"):
-        pt.check_existing(cells, keys)
-    cells, tables = pt.make_plan(config(tmp_path, train_overrides={"ppo": {"minibatch": 16, "epochs": 1, "d_model": 16},
+        plan.check_existing(cells, keys)
+    cells, tables = plan.make_plan(config(tmp_path, train_overrides={"ppo": {"minibatch": 16, "epochs": 1, "d_model": 16},
                                                                    "decision": {"env_reward_norm": "none"}}))
     assert cells[train.key].config["decision"]["env_reward_norm"] == "none"
-    pt.check_existing(cells, keys)
+    plan.check_existing(cells, keys)
 
 
 def test_warmup_chunks_are_reused_only_for_the_same_identity(tmp_path):
-    pt = recipe()
     src, dst, alien = tmp_path / "w40", tmp_path / "w80", tmp_path / "other"
     for d in (src, alien):
         (d / "chunks").mkdir(parents=True)
     (src / "warmup_config.json").write_text(json.dumps({"horizon": 10}))
     for e in range(3):
         (src / "chunks" / f"ep{e:06d}.npz").write_bytes(b"x" * (e + 1))
-    assert pt._seed_chunks(str(src), str(dst)) == 3
+    assert runner.seed_chunks(str(src), str(dst)) == 3
     assert sorted(p.name for p in (dst / "chunks").iterdir()) == ["ep000000.npz", "ep000001.npz", "ep000002.npz"]
-    assert pt._seed_chunks(str(src), str(dst)) == 0  # already there
+    assert runner.seed_chunks(str(src), str(dst)) == 0  # already there
     (alien / "warmup_config.json").write_text(json.dumps({"horizon": 12}))
-    assert pt._seed_chunks(str(src), str(alien)) == 0  # another identity: nothing copied
+    assert runner.seed_chunks(str(src), str(alien)) == 0  # another identity: nothing copied
     assert not list((alien / "chunks").iterdir())
 
 
@@ -200,7 +210,7 @@ def welch_p(a, b):
     return 2 * stats.t.sf(abs(t), df)
 
 
-def write_fake_results(pt, cells, tables):
+def write_fake_results(cells, tables):
     by_eval = {}
     for e in tables["table1"]:
         for i, k in enumerate(e["evals"]):
@@ -232,13 +242,12 @@ def write_fake_results(pt, cells, tables):
 
 
 def test_report_on_fake_results_known_means_stds_and_p_values(tmp_path):
-    pt = recipe()
     cfg = config(tmp_path, seeds=[0, 1, 2], sensitivity_seeds=[0, 1, 2])
-    cells, tables = pt.make_plan(cfg)
-    write_fake_results(pt, cells, tables)
+    cells, tables = plan.make_plan(cfg)
+    write_fake_results(cells, tables)
     info = {"command": "python recipes/paper_tables.py budget=tiny", "date": "2026-01-01T00:00:00", "wall_s": 1.0,
             "ran": 0, "skipped": len(cells), "failed": {}, "cells_wall_s": 1.0 * len(cells)}
-    results = pt.write_report(cfg, cells, tables, list(pt.TABLES), info, Path(cfg["out"]))
+    results = report.write_report(cfg, cells, tables, list(plan.TABLES), info, Path(cfg["out"]))
     md = (Path(cfg["out"]) / "tables.md").read_text()
     t1 = results["tables"]["table1"]["merge"]
     assert t1["best_baseline"] == "world_model"  # ties with idm_mobil on CR, higher return
@@ -280,19 +289,17 @@ def pt_fmt_p(p):
 
 
 def test_report_says_what_is_missing(tmp_path):
-    pt = recipe()
     cfg = config(tmp_path)
-    cells, tables = pt.make_plan(cfg)
+    cells, tables = plan.make_plan(cfg)
     info = {"command": "x", "date": "d", "wall_s": 0.0, "ran": 0, "skipped": 0, "failed": {}, "cells_wall_s": 0.0}
-    results = pt.write_report(cfg, cells, tables, ["table1"], info, Path(cfg["out"]))
-    assert set(results["incomplete"]) == set(pt.TABLES) and not results["tables"]
+    results = report.write_report(cfg, cells, tables, ["table1"], info, Path(cfg["out"]))
+    assert set(results["incomplete"]) == set(plan.TABLES) and not results["tables"]
     assert "Not generated yet: 0 of" in (Path(cfg["out"]) / "tables.md").read_text()
 
 
 def test_report_only_runs_nothing_and_reports_the_missing_cells(tmp_path):
-    pt = recipe()
     cfg = dict(config(tmp_path), report_only=True, tables=["table1"])
-    out = pt.run(cfg)
+    out = paper_tables.run(cfg)
     assert out["run"]["ran"] == 0 and "table1" in out["incomplete"]
     assert not (tmp_path / "art").exists()  # no warm-up, no training
     assert "Not generated yet" in (tmp_path / "out" / "tables.md").read_text()
