@@ -27,7 +27,7 @@ from typing import Any
 from omegaconf import OmegaConf
 
 from gapl.config import ConfigError, check_choice, check_float, check_int, check_keys, load_recipe_config
-from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM
+from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM, PRESETS
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = ROOT / "recipes" / "config"
@@ -97,7 +97,6 @@ def cli(recipe: str, overrides: dict[str, Any]) -> str:
 def validate(cfg: dict[str, Any]) -> dict[str, Any]:
     """Check every field of this recipe's config before any work; returns the selected budget."""
     from gapl.envs import SCENARIOS
-    from gapl.decision.pipeline import PRESETS
     from gapl.evaluation.planners import PLANNERS
 
     check_keys("config", cfg, TOP_KEYS)
@@ -329,14 +328,15 @@ class PlanBuilder:
         samples = self.b["warmup_samples"] if samples is None else samples
         horizon = self.cfg["horizon"] if horizon is None else horizon
         weights = tuple(weights or self.default_w)
-        name = f"{preset}-w{samples}-L{horizon}" + ("" if preset == "wo_distiller" else f"-{_wtag(weights)}")
+        shapes = PRESETS[preset].shapes_reward  # plain PPO: no reward stages, the weights do not matter
+        name = f"{preset}-w{samples}-L{horizon}" + (f"-{_wtag(weights)}" if shapes else "")
         key = f"train/{scenario}/{name}-s{seed}"
         if key in self.cells:
             return self.cells[key]
         art = self.artifact(scenario, samples, horizon)
         out = self.runs / key
         o = self._train_overrides(scenario, preset, seed, samples, horizon, weights, out)
-        fps = self.est["train_frames_per_s"][scenario] * (1.2 if preset == "wo_distiller" else 1.0)
+        fps = self.est["train_frames_per_s"][scenario] * (1.0 if shapes else 1.2)
         cell = Cell(key, "train", out, "gapl_ppo", o, compose("gapl_ppo", o), deps=(art.key,),
                     meta={"scenario": scenario, "preset": preset, "seed": seed, "samples": samples,
                           "horizon": horizon, "weights": list(weights), "name": name},
