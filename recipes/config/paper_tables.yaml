@@ -67,14 +67,14 @@ budgets:
   small:                   # fits in 2 hours here (measured: docs/paper_tables.md)
     seeds: [0, 1]          # Tables 1, 2 (and 4)
     sensitivity_seeds: [0] # Table 3, Fig. 3, Appendix F: one seed (no std); [0, 1] adds ~14 min (estimate)
-    frames: 2048           # 8 PPO iterations of 256 frames (4096 until 2026-12-15: over 2 h)
+    frames: 2048           # 8 PPO iterations of 256 frames (4096 frames: over 2 h here)
     frames_per_batch: 256
     num_envs: 4            # paper, Appendix A
     eval_episodes: 8
     eval_max_steps: null
     warmup_samples: 2400   # the paper's sizes / 10
     vehicles_count: 10
-    grounder: {max_epochs: 300, patience: 20}  # was 60 / 10 until 2026-12-15 (docs/grounder.md)
+    grounder: {max_epochs: 300, patience: 20}  # the paper's; 60 / 10 leaves the grounder near the mean (docs/grounder.md)
     train_overrides: {}
     table1: {scenarios: [highway, merge, roundabout, intersection],
              methods: [gapl, ppo, idm_mobil, random, saycan, reflexion, rollout, world_model]}
