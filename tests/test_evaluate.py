@@ -65,6 +65,7 @@ def test_target_trajectory_does_not_depend_on_the_planner(tmp_path):
 @pytest.mark.parametrize("override,match", [
     ("planner=fancy", "planner='fancy'"), ("seeds=[]", "seeds=[]"), ("workers=0", "workers=0"),
     ("planner=ppo", "needs checkpoint"), ("planner_options.top_k=9", "top_k=9"), ("llm.temperature=9", "temperature=9"),
+    ("env_shift=maybe", "env_shift='maybe'"),
 ])
 def test_bad_config_fails_before_work(tmp_path, override, match):
     res = evaluate(tmp_path / "x", override)

@@ -11,9 +11,15 @@ one process. Actions are deterministic (trained policies: argmax). Writes, atomi
 * ``<out>/episodes.jsonl``: one :class:`gapl.evaluation.metrics.EpisodeRecord` per line, sorted by (seed,
   episode), rewritten as results arrive;
 * ``<out>/summary.json``: means and stds (:func:`gapl.evaluation.metrics.summarize`), the planner's
-  provenance (LLM backend, checkpoints) and the config;
+  provenance (LLM backend, checkpoints), the training and the evaluation env configuration
+  (``train_env``, ``eval_env``, ``env_shift``) and the config;
 
 and prints a table.
+
+A checkpoint (``ppo``, ``gapl``, ``shaped_from``) is evaluated on the env it was trained with
+(``env.vehicles_count`` and ``env.knobs`` must match its run's); ``env_shift=true`` evaluates it on
+other knobs (e.g. ``env.knobs={lanes_count: 4, vehicles_density: 3}``) when the observation and
+action spaces are the same (:func:`gapl.envs.grid.check_env_match`), checked before any episode.
 
 :func:`run` is that config-driven entry point (``recipes/evaluate.py``). Without a config,
 :func:`evaluate_planner` plays a planner on given ``(seed, episode)`` pairs and returns their
@@ -32,7 +38,8 @@ from pathlib import Path
 from typing import Any
 
 TOP_KEYS = ("planner", "scenario", "episodes", "seeds", "workers", "max_steps", "checkpoint", "grounder", "env",
-            "planner_options", "llm", "out", "progress", "shaped_from", "video", "video_episodes", "video_fps")
+            "planner_options", "llm", "out", "progress", "shaped_from", "video", "video_episodes", "video_fps",
+            "env_shift")
 """The keys of :func:`run`'s config (``recipes/config/evaluate.yaml``)."""
 
 
@@ -55,6 +62,7 @@ def validate(cfg: dict) -> None:
     allowed values; ``FileNotFoundError`` for a missing checkpoint or grounder; a damaged checkpoint fails here)."""
     from gapl.config import ConfigError, check_choice, check_int, check_keys
     from gapl.envs import SCENARIOS, scenario_config
+    from gapl.envs.grid import check_env_match
     from gapl.llm.evaluator import LLMConfig
     from gapl.evaluation.planners import NEEDS_CHECKPOINT, NEEDS_GROUNDER, PLANNERS, PlannerOptions
     from gapl.runs import EVAL_FIX, load_run_checkpoint
@@ -75,6 +83,7 @@ def validate(cfg: dict) -> None:
         check_int("max_steps", cfg["max_steps"], min_value=1)
     check_choice("progress", cfg["progress"], (True, False))
     check_choice("video", cfg.get("video", False), (True, False))
+    check_choice("env_shift", cfg.get("env_shift", False), (True, False))
     check_int("video_episodes", cfg.get("video_episodes", 1), min_value=1)
     check_int("video_fps", cfg.get("video_fps", 4), min_value=1, max_value=60)
     check_keys("env", cfg["env"], ("vehicles_count", "knobs"))
@@ -90,14 +99,20 @@ def validate(cfg: dict) -> None:
             if not isinstance(path, str) or not os.path.isfile(path):
                 raise FileNotFoundError(f"shaped_from={path!r} (seed {s}) does not exist; it must be a "
                                         "recipes/gapl_ppo.py checkpoint.pt of a preset with a shaped reward")
-            load_run_checkpoint(path, fix=EVAL_FIX)  # a damaged file fails here, before any episode
+            state = load_run_checkpoint(path, fix=EVAL_FIX)  # a damaged file fails here, before any episode
+            if cfg.get("env_shift", False) and state["config"].get("scenario") == cfg["scenario"]:
+                check_env_match(cfg["scenario"], state["config"]["env"], cfg["env"], what=f"shaped_from={path!r}",
+                                env_shift=True)
     if cfg["planner"] in NEEDS_CHECKPOINT:
         if not cfg["checkpoint"]:
             raise ConfigError(f"planner={cfg['planner']!r} needs checkpoint=<recipes/gapl_ppo.py checkpoint.pt>")
         for s in seeds:
             if not os.path.isfile(checkpoint_for(cfg, s)):
                 raise FileNotFoundError(f"checkpoint={checkpoint_for(cfg, s)!r} (seed {s}) does not exist")
-            load_run_checkpoint(checkpoint_for(cfg, s), fix=EVAL_FIX)
+            state = load_run_checkpoint(checkpoint_for(cfg, s), fix=EVAL_FIX)
+            if state["config"].get("scenario") == cfg["scenario"] and "env" in state["config"]:
+                check_env_match(cfg["scenario"], state["config"]["env"], cfg["env"],
+                                what=f"checkpoint {checkpoint_for(cfg, s)!r}", env_shift=cfg.get("env_shift", False))
     if cfg["planner"] in NEEDS_GROUNDER and not (cfg["grounder"] and os.path.isfile(cfg["grounder"])):
         raise FileNotFoundError(f"planner={cfg['planner']!r} needs grounder=<grounder.pt>; {cfg['grounder']!r} "
                                 "does not exist (recipes/gapl_ppo.py or recipes/train_grounder.py make one)")
@@ -129,7 +144,8 @@ def build(cfg: dict, seed: int):
         env = make_gym_env(cfg["scenario"], vehicles_count=e["vehicles_count"], **dict(e["knobs"]))
         planner = make_planner(cfg["planner"], scenario=cfg["scenario"], vehicles_count=e["vehicles_count"],
                                env_knobs=dict(e["knobs"]), options=PlannerOptions(**cfg["planner_options"]),
-                               llm_config=LLMConfig(**cfg["llm"]), grounder=cfg["grounder"], checkpoint=ckpt)
+                               llm_config=LLMConfig(**cfg["llm"]), grounder=cfg["grounder"], checkpoint=ckpt,
+                               env_shift=cfg.get("env_shift", False))
         if cfg.get("video", False):
             from gapl.video import enable_rendering
 
@@ -147,7 +163,7 @@ def scorer_for(cfg: dict, seed: int):
         return None
     key = ("shaped", path)
     if key not in _WORKER:
-        scorer = ShapedReturnScorer(path)
+        scorer = ShapedReturnScorer(path, env=cfg["env"] if cfg.get("env_shift", False) else None)
         if scorer.scenario != cfg["scenario"]:
             from gapl.config import ConfigError
 
@@ -275,6 +291,32 @@ def video_recorder(cfg: dict, env, planner, seed: int, episode: int):
                            fps=cfg.get("video_fps", 4))
 
 
+def train_env(cfg: dict) -> dict | None:
+    """The env section (``{"vehicles_count", "knobs"}``, plus ``grid`` for a grid run) that :func:`run`'s
+    planner was trained with: a checkpoint's run (``ppo``, ``gapl``; ``{"by_seed": {seed: section}}``
+    when the seeds' checkpoints differ), a grounder's warm-up data (``saycan``, ``rollout``,
+    ``world_model``, ``greedy``; with ``"source": "grounder warm-up"``), or None for a planner that
+    was not trained (``idm_mobil``, ``random``, ``reflexion``)."""
+    from gapl.envs.grid import env_section
+    from gapl.evaluation.planners import NEEDS_CHECKPOINT, NEEDS_GROUNDER
+    from gapl.runs import EVAL_FIX, load_run_checkpoint
+
+    if cfg["planner"] in NEEDS_CHECKPOINT:
+        by_seed = {str(s): env_section(load_run_checkpoint(checkpoint_for(cfg, s), fix=EVAL_FIX)["config"]["env"])
+                   for s in cfg["seeds"]}
+        sections = list(by_seed.values())
+        return sections[0] if all(x == sections[0] for x in sections) else {"by_seed": by_seed}
+    if cfg["planner"] in NEEDS_GROUNDER:
+        from gapl.grounder.train import load_grounder
+
+        ident = load_grounder(cfg["grounder"])[1].get("data_identity") or {}
+        if "vehicles_count" not in ident:
+            return None
+        return {**env_section({"vehicles_count": ident["vehicles_count"], "knobs": ident.get("env") or {}}),
+                "source": "grounder warm-up"}
+    return None
+
+
 def run_unit(cfg: dict, seed: int, episodes: list[int]) -> list[dict]:
     """Episodes of one seed, in order, in this process (JSON records; one task of :func:`run`'s worker pool)."""
     env, planner = build(cfg, seed)
@@ -307,13 +349,26 @@ def format_table(summary: dict) -> str:
 
     head = (f"{summary['planner']} on {summary['scenario']}: {summary['n_episodes']} episodes, "
             f"seeds {summary['seeds']}, LLM backend: {summary['provenance'].get('llm_backend')}")
-    lines = [head, f"| {'metric':<22} | {'over episodes':>20} | {'95 % CI':>20} | {'over seed means':>20} |",
+    lines = [head]
+    if summary.get("eval_env") is not None:
+        env = f"env: {_env_text(summary['eval_env'])}"
+        if summary.get("train_env") is not None:
+            env += f"; trained with {_env_text(summary['train_env'])}"
+        lines.append(env + ("  (env_shift=true)" if summary.get("env_shift") else ""))
+    lines += [f"| {'metric':<22} | {'over episodes':>20} | {'95 % CI':>20} | {'over seed means':>20} |",
              f"|{'-' * 24}|{'-' * 22}|{'-' * 22}|{'-' * 22}|"]
     for label, key in SUMMARY_ROWS:
         lines.append(f"| {label:<22} | {cell(summary['episodes'].get(key, {})):>20} | {ci('episodes', key):>20} | "
                      f"{cell(summary['across_seeds'].get(key, {})):>20} |")
     lines.append(f"actions (pooled over episodes): {format_histogram(summary.get('actions'), top=5)}")
     return "\n".join(lines)
+
+
+def _env_text(env: dict) -> str:
+    if "by_seed" in env:
+        return "; ".join(f"seed {s}: {_env_text(e)}" for s, e in env["by_seed"].items())
+    text = f"vehicles_count={env['vehicles_count']}, knobs={env['knobs']}"
+    return text + (f", grid={env['grid']}" if env.get("grid") else "")
 
 
 def _write_episodes(path: Path, records: list[dict]) -> None:
@@ -331,6 +386,7 @@ def run(cfg: dict) -> dict:
     ``<out>/episodes.jsonl`` (as results arrive) and ``<out>/summary.json`` (module docstring)."""
     from tqdm.auto import tqdm
 
+    from gapl.envs.grid import env_section
     from gapl.evaluation.metrics import summarize
     from gapl.evaluation.planners import PLANNER_CATEGORIES, PLANNER_CLASSES, PLANNERS
     from gapl.io import atomic_write_json, package_versions
@@ -371,6 +427,9 @@ def run(cfg: dict) -> dict:
     bar.close()
     summary = summarize(records)
     summary["provenance"] = provenance
+    summary["train_env"] = train_env(cfg)
+    summary["eval_env"] = env_section(cfg["env"])
+    summary["env_shift"] = bool(cfg.get("env_shift", False))
     steps = sum(r["steps"] for r in records) or 1
     spent = {k: sum(r["extra"].get(k, 0) for r in records) for k in ("llm_tokens", "llm_cost_usd", "llm_latency_s")}
     summary["llm"] = {"calls": round(sum(r["llm_calls_per_step"] * r["steps"] for r in records)), **spent,

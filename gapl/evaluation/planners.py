@@ -353,7 +353,7 @@ class PolicyPlanner(Planner):
     required_preset: str | None = None
 
     def __init__(self, checkpoint: str, scenario: str, vehicles_count: int, env_knobs: dict[str, Any],
-                 llm_config: Any = None):
+                 llm_config: Any = None, env_shift: bool = False):
         super().__init__()
         import torch
 
@@ -368,14 +368,11 @@ class PolicyPlanner(Planner):
         if cfg["scenario"] != scenario:
             raise ConfigError(f"checkpoint {self.checkpoint!r} was trained on scenario={cfg['scenario']!r}, "
                               f"not {scenario!r}")
-        def dynamics(knobs):  # fast_sim gives bit-identical dynamics: not a difference
-            return {k: v for k, v in dict(knobs).items() if k != "fast_sim"}
+        from gapl.envs.grid import check_env_match
 
-        if int(cfg["env"]["vehicles_count"]) != int(vehicles_count) or dynamics(cfg["env"]["knobs"]) != dynamics(env_knobs):
-            raise ConfigError(
-                f"checkpoint {self.checkpoint!r} was trained with env.vehicles_count={cfg['env']['vehicles_count']} and "
-                f"env.knobs={dict(cfg['env']['knobs'])}; the evaluation uses env.vehicles_count={vehicles_count} and "
-                f"env.knobs={dict(env_knobs)}: set them to match")
+        check_env_match(scenario, cfg["env"], {"vehicles_count": vehicles_count, "knobs": env_knobs},
+                        what=f"checkpoint {self.checkpoint!r}", env_shift=env_shift)
+        self.train_env = cfg["env"]
         self.seq_len = int(cfg["ppo"]["seq_len"])
         self.top_n = int(cfg["decision"].get("top_n", N_ACTIONS))
         if cfg["_mask_actions"] and self.preset in ("gapl", "wo_sim") and self.top_n < N_ACTIONS:
@@ -401,7 +398,8 @@ class PolicyPlanner(Planner):
 
     def describe(self):
         return {**super().describe(), "checkpoint": self.checkpoint, "preset": self.preset,
-                "train_seed": self.run_config.get("seed"), "train_frames": self.run_config.get("_frames")}
+                "train_seed": self.run_config.get("seed"), "train_frames": self.run_config.get("_frames"),
+                "train_env": self.train_env}
 
 
 class GAPLPlanner(PolicyPlanner):
@@ -652,8 +650,12 @@ def make_planner(
     llm_config: Any = None,
     grounder: str | None = None,
     checkpoint: str | None = None,
+    env_shift: bool = False,
 ) -> Planner:
-    """Build planner ``name`` (one of :data:`PLANNERS`) for a scenario; clear errors for missing inputs."""
+    """Build planner ``name`` (one of :data:`PLANNERS`) for a scenario; clear errors for missing inputs.
+
+    ``env_shift``: a checkpoint (``ppo``, ``gapl``) may be evaluated on other env knobs than it was
+    trained with when the observation and action spaces are the same (:func:`gapl.envs.grid.check_env_match`)."""
     check_choice("planner", name, PLANNERS)
     knobs = dict(env_knobs or {})
     options = options or PlannerOptions()
@@ -666,9 +668,9 @@ def make_planner(
     if name == "random":
         return RandomPlanner()
     if name == "ppo":
-        return PolicyPlanner(checkpoint, scenario, vehicles_count, knobs, llm_config)
+        return PolicyPlanner(checkpoint, scenario, vehicles_count, knobs, llm_config, env_shift)
     if name == "gapl":
-        return GAPLPlanner(checkpoint, scenario, vehicles_count, knobs, llm_config)
+        return GAPLPlanner(checkpoint, scenario, vehicles_count, knobs, llm_config, env_shift)
     if name == "reflexion":
         return ReflexionPlanner(scenario, llm_config, options, knobs)
     g = _Grounder(grounder, scenario, vehicles_count)

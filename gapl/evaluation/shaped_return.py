@@ -47,9 +47,13 @@ class ShapedReturnScorer:
         checkpoint: a ``recipes/gapl_ppo.py`` ``checkpoint.pt`` of a preset in :data:`SHAPED_PRESETS`.
         llm_config: overrides the run's ``llm`` config (e.g. another cache path); default: the run's.
         tolerance: largest allowed distance [m] between a replayed and a recorded ego position.
+        env: an ``env`` section (``{"vehicles_count", "knobs"}``) to replay in instead of the run's, for
+            episodes evaluated under a configuration shift (``recipes/evaluate.py env_shift=true``); its
+            observation and action spaces must be the run's (:func:`gapl.envs.grid.check_env_match`).
     """
 
-    def __init__(self, checkpoint: str | Path, llm_config: Any = None, tolerance: float = 1e-2):
+    def __init__(self, checkpoint: str | Path, llm_config: Any = None, tolerance: float = 1e-2,
+                 env: dict[str, Any] | None = None):
         import torch
 
         from gapl.config import ConfigError
@@ -69,6 +73,11 @@ class ShapedReturnScorer:
         if cfg["preset"] not in SHAPED_PRESETS:
             raise ConfigError(f"shaped_from={self.checkpoint!r} is a preset={cfg['preset']!r} run, which has no shaped "
                               f"reward; allowed presets: {SHAPED_PRESETS}")
+        if env is not None:
+            from gapl.envs.grid import check_env_match
+
+            check_env_match(cfg["scenario"], cfg["env"], env, what=f"shaped_from={self.checkpoint!r}", env_shift=True)
+            cfg = {**cfg, "env": {"vehicles_count": int(env["vehicles_count"]), "knobs": dict(env["knobs"])}}
         self.config = cfg
         self.scenario = cfg["scenario"]
         self.tolerance = float(tolerance)

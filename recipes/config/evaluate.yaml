@@ -12,6 +12,9 @@ checkpoint: null           # ppo / gapl: a recipes/gapl_ppo.py checkpoint.pt; "{
 grounder: artifacts/grounder/${scenario}-n${env.vehicles_count}/grounder.pt  # saycan, rollout, world_model, greedy
 shaped_from: null          # a GAPL run's checkpoint.pt ("{seed}" replaced): each episode's shaped_return under
                            # that run's shaped reward (gapl.evaluation.shaped_return; docs/metrics.md); null: not scored
+env_shift: false           # true: a checkpoint (ppo, gapl, shaped_from) may be evaluated on other env.knobs than it was
+                           # trained with (e.g. lanes_count, vehicles_density) when the observation and action spaces
+                           # are the same (N, features, action set; gapl.envs.grid.check_env_match); false: they must match
 env:
   vehicles_count: 10       # N
   knobs: {}                # lanes_count, vehicles_density, duration, ... (gapl.envs.scenario_config); fast_sim: false = stock highway-env (default true: gapl.envs.fast_sim, bit-identical)
