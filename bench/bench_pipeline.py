@@ -2,7 +2,7 @@
 
     python bench/bench_pipeline.py [--scenarios highway merge roundabout intersection] [--frames 768]
 
-For each scenario, the recipe's own training stage (``stage_train``: collection + GAE + the PPO /
+For each scenario, the main job's training loop (``gapl.decision.train.train``: collection + GAE + the PPO /
 distiller update, checkpoints) runs with the yaml defaults (4 envs, 256 frames per batch, 4 epochs,
 minibatch 128) for preset ``wo_distiller`` (plain PPO) and ``gapl`` (LLM stage + grounder + distiller
 + shaped reward), each with ``collector.kind=single`` (one Collector over ParallelEnv, the whole
@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 class _Clock:
-    """A ``stage_train`` logger that notes when each batch ends."""
+    """A ``gapl.decision.train.train`` logger that notes when each batch ends."""
 
     def __init__(self):
         self.marks: list[tuple[int, float]] = []
@@ -63,11 +63,11 @@ def train_fps(recipe, scenario: str, preset: str, kind: str, frames: int, tmp: P
         f"scenario={scenario}", f"preset={preset}", f"collector.kind={kind}", f"ppo.total_frames={frames}",
         f"out={run}", "progress=false", f"llm.cache_path={run / 'llm.sqlite'}", f"checkpoint_every={10**6}"])),
         resolve=True)
-    recipe.validate(cfg)
+    cfg = recipe.validate(cfg)
     run.mkdir(parents=True)
     clock = _Clock()
     t0 = time.perf_counter()
-    recipe.stage_train(cfg, ckpt, (torch.zeros(4), torch.ones(4)), run, {}, None, logger=clock)
+    recipe.train(cfg, ckpt, (torch.zeros(4), torch.ones(4)), run, logger=clock)
     (f0, t1), (f1, t2) = clock.marks[0], clock.marks[-1]
     return (f1 - f0) / (t2 - t1), t1 - t0
 

@@ -1,12 +1,15 @@
-"""GAPL end to end: ``python recipes/gapl_ppo.py scenario=merge`` (config: recipes/config/gapl_ppo.yaml).
+"""The main job: ``python recipes/gapl_ppo.py scenario=merge`` (config: :class:`gapl.decision.config.TrainRunConfig`).
 
-Stages, each reusing an existing artifact whose config matches:
-1. warm-up data (gapl.effects.warmup), 2. grounder (gapl.grounder.train), 3. joint training: clipped PPO
-(TorchRL ``ClipPPOLoss`` + ``GAE``) on the shaped reward with the distiller loss in the same
-optimizer step, L = lambda_PPO L_PPO + lambda_Dis L_Dis, 4. an evaluation summary.
-Checkpoints every ``checkpoint_every`` batches; ``resume=true`` continues after a kill.
-With ``eval.every_frames=N`` the training loop also evaluates the deterministic policy every N frames
-(:func:`curve_point`) and keeps the rows in the checkpoint and ``<out>/curve.csv``.
+:func:`run` validates the config, locks the run directory and runs the stages, each reusing an
+existing artifact whose config matches: 1. warm-up data (:func:`stage_warmup`), 2. grounder
+(:func:`stage_grounder`), 3. joint training (:func:`train`: clipped PPO, TorchRL ``ClipPPOLoss`` + ``GAE``,
+on the shaped reward with the distiller loss in the same optimizer step,
+L = lambda_PPO L_PPO + lambda_Dis L_Dis; the loop in one function as in TorchRL's
+``sota-implementations/ppo/ppo_mujoco.py``, with :func:`update`, :func:`log_batch` and
+:func:`save_checkpoint`), 4. the evaluation summary (:func:`stage_eval`).
+Checkpoints every ``checkpoint_every`` batches; ``resume=true`` continues after a kill
+(:func:`load_resume_state`). With ``eval.every_frames=N`` training also evaluates the deterministic
+policy every N frames (:func:`curve_point`) and keeps the rows in the checkpoint and ``<out>/curve.csv``.
 """
 
 from __future__ import annotations
@@ -131,34 +134,250 @@ def load_resume_state(cfg: TrainRunConfig, out: Path) -> dict | None:
     return state
 
 
-def stage_train(cfg: dict | TrainRunConfig, ckpt: Path | None, stats, out: Path, stage_times: dict, resume_state: dict | None = None,
-                budget=None, logger=None):
-    import torch
+def train(cfg: TrainRunConfig, grounder_ckpt: Path | None, stats, out: Path, *, resume_state: dict | None = None,
+          budget=None, logger=None, stage_times: dict | None = None):
+    """Joint PPO + distiller training of ``cfg`` in the run directory ``out``; returns ``(actor, distiller,
+    reward_norm, history, LLM counters)``.
 
-    from gapl.llm.evaluator import LLMEffectEvaluator
+    Args:
+        cfg: the run's config (a plain dict is read by :func:`as_config`).
+        grounder_ckpt: the grounder checkpoint (presets with a grounder), or ``None``.
+        stats: ``(mean, std)`` of the warm-up effects (the fixed ``Nor`` of the utilities).
+        out: the run directory: ``checkpoint.pt`` every ``checkpoint_every`` batches, ``history.json``,
+            ``curve.csv`` (``eval.every_frames`` > 0), ``logs/``.
+        resume_state: :func:`load_resume_state`'s state to continue from, or ``None``.
+        budget: the run's :class:`gapl.llm.evaluator.LLMBudget` (``None``: no caps).
+        logger: a :class:`gapl.loggers.RunLogger` (``None``: one of ``cfg.logger`` in ``out``).
+        stage_times: gets ``train_s``.
+    """
+    import torch
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+    from tqdm.auto import tqdm
+
     from gapl.decision.pipeline import TrainingCollection
+    from gapl.decision.policy import make_actor_critic
     from gapl.decision.utility import Distiller, RunningNorm
+    from gapl.experiments.curves import curve_csv_bytes, curve_due
+    from gapl.llm.evaluator import LLMBudgetExceeded, LLMEffectEvaluator
+    from gapl.transforms import LLM_CANDIDATES_KEY
 
     cfg = as_config(cfg)
+    p, preset = cfg.ppo, cfg.preset_spec
+    state_path = out / "checkpoint.pt"
+
+    # Create the distiller, Nor(r_env) and the LLM evaluator (the env stages' trained / running parts)
     torch.manual_seed(cfg.seed)
-    mean, std = stats
-    distiller, reward_norm = Distiller(mean, std), RunningNorm()
-    evaluator = LLMEffectEvaluator(cfg.llm, budget=budget) if cfg.preset_spec.uses_llm else None
+    distiller, reward_norm = Distiller(*stats), RunningNorm()
+    evaluator = LLMEffectEvaluator(cfg.llm, budget=budget) if preset.uses_llm else None
+
+    # Create the collection (collector.kind); a resumed run goes on with new episodes (env seed offset
+    # by the batches done), not a replay of the first ones
     done_batches = resume_state["batch"] if resume_state else 0
-    # a resumed run goes on with new episodes (env seed offset by the batches done), not a replay of the first ones
-    # collection: collector.kind (gapl.decision.pipeline.TrainingCollection; both kinds on-policy alike)
-    collection = TrainingCollection(cfg, ckpt, distiller, reward_norm, evaluator, collector=cfg.collector,
+    collection = TrainingCollection(cfg, grounder_ckpt, distiller, reward_norm, evaluator, collector=cfg.collector,
                                     seed=cfg.seed + 1_000_003 * done_batches)
-    evaluate_curve = None
-    if cfg.eval.every_frames:  # learning-curve points (eval.every_frames; gapl.experiments.curves)
-        def evaluate_curve(actor, batch, frames):
-            return curve_point(cfg, ckpt, actor, distiller, reward_norm, batch, frames, budget=budget)
     try:
-        return _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_times, resume_state, logger,
-                           evaluate_curve=evaluate_curve)
+        # Create models: the same initial policy for every preset of a seed (fair ablations)
+        torch.manual_seed(cfg.seed)
+        n_obs = collection.env.observation_spec["observation"].shape[-2:]
+        mask_key = LLM_CANDIDATES_KEY if (cfg.decision.mask_actions and preset.uses_llm) else None
+        actor, critic = make_actor_critic(collection.env.action_spec, p.seq_len, n_obs[0], n_obs[1],
+                                          d_model=p.d_model, mask_key=mask_key)
+        with torch.no_grad():
+            probe = collection.probe()
+            actor(probe)
+            critic(probe)
+
+        # Create loss and optimizer: L = lambda_PPO L_PPO + lambda_Dis L_Dis in one Adam step
+        loss_mod = ClipPPOLoss(actor, critic, clip_epsilon=p.clip, entropy_coeff=p.entropy,
+                               normalize_advantage=True, loss_critic_type="smooth_l1")
+        gae = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=critic, average_gae=False)
+        optim = torch.optim.Adam([{"params": loss_mod.parameters(), "lr": p.lr},
+                                  {"params": distiller.parameters(), "lr": p.distiller_lr}])
+
+        # Restore a resumed run; the files on disk then match its checkpoint
+        batch_idx, frames_done, history, curve = 0, 0, [], []
+        if resume_state is not None:
+            restore_training_state(resume_state, state_path, loss_mod, actor, distiller, reward_norm, optim)
+            batch_idx, frames_done = resume_state["batch"], resume_state["frames"]
+            history, curve = list(resume_state["history"]), list(resume_state.get("curve", []))
+        start_batch = batch_idx
+        sync_run_files(out, history, frames_done)
+        curves = bool(cfg.eval.every_frames)  # learning-curve points; the initial policy is point 0
+        if curves:
+            if frames_done == 0:
+                curve = [curve_point(cfg, grounder_ckpt, actor, distiller, reward_norm, 0, 0, budget=budget)]
+            _write(out / "curve.csv", curve_csv_bytes(curve))
+        if logger is None:
+            from gapl.loggers import RunLogger
+
+            logger = RunLogger(cfg.logger, out)  # logs/ (CSV) + the chosen one (docs/logging.md)
+
+        # What collection changes besides the batch, as it was after the last finished batch
+        # (a checkpoint saves this, so a budget stop mid-batch resumes from the batch before)
+        def collection_state() -> dict:
+            import copy
+
+            return {"reward_norm": copy.deepcopy(reward_norm.state_dict()), "torch_rng": torch.get_rng_state()}
+
+        def checkpoint() -> None:
+            save_checkpoint(out, loss_mod=loss_mod, actor=actor, distiller=distiller, optim=optim,
+                            collected=collected, batch=batch_idx, frames=frames_done, cfg=cfg, history=history,
+                            evaluator=evaluator, curve=curve)
+
+        # Main loop
+        t0 = time.time()
+        remaining = p.total_frames - frames_done
+        if remaining > 0:
+            collector = collection.collector(actor, p.frames_per_batch, remaining)
+            bar = tqdm(total=p.total_frames, initial=frames_done, unit="frame", desc=f"{cfg.preset} {cfg.scenario}",
+                       disable=not cfg.progress, dynamic_ncols=True)
+            collected = collection_state()
+            try:
+                for batch in collector:
+                    batch = collection.postprocess(batch)  # multi_sync: reward stages, LLM counters
+                    batch_idx += 1
+                    frames_done += batch.numel()
+
+                    # Compute GAE, then the PPO (+ distiller) epochs over shuffled minibatches
+                    with torch.no_grad():
+                        gae(batch)
+                    flat = batch.reshape(-1)
+                    losses_ppo, losses_dis = [], []
+                    for _ in range(p.epochs):
+                        perm = torch.randperm(flat.shape[0])
+                        for i in range(0, flat.shape[0], p.minibatch):
+                            l_ppo, l_dis = update(flat[perm[i : i + p.minibatch]], loss_mod, distiller, optim, p,
+                                                  train_distiller=preset.trains_distiller)
+                            losses_ppo.append(l_ppo)
+                            if l_dis is not None:
+                                losses_dis.append(l_dis)
+
+                    # Log the batch
+                    row = log_batch(batch, batch_idx, frames_done, losses_ppo, losses_dis, logger, evaluator,
+                                    frames_per_s=frames_done / max(time.time() - t0, 1e-9) if start_batch == 0
+                                    else None)
+                    history.append(row)
+                    bar.update(batch.numel())
+                    bar.set_postfix(ret_env=row["episode_return_env"], ret_shaped=row["episode_return_shaped"])
+                    collected = collection_state()
+
+                    # Learning-curve point (own env, training's RNG untouched) and checkpoint
+                    point = curves and curve_due(frames_done, cfg.eval.every_frames)
+                    if point:
+                        curve.append(curve_point(cfg, grounder_ckpt, actor, distiller, reward_norm, batch_idx,
+                                                 frames_done, budget=budget))
+                    if batch_idx % cfg.checkpoint_every == 0 or frames_done >= p.total_frames or point:
+                        checkpoint()  # every curve row is in a checkpoint before it is in curve.csv
+                    if point:
+                        _write(out / "curve.csv", curve_csv_bytes(curve))
+            except LLMBudgetExceeded as err:
+                bar.close()
+                collection.close()
+                checkpoint()  # the state after the last finished batch; the batch in collection is dropped
+                raise LLMBudgetExceeded(err.field, err.limit, err.calls, err.cost_usd, detail=(
+                    f"Training stopped during batch {batch_idx + 1}; {state_path} holds batch {batch_idx} "
+                    f"({frames_done} frames): raise {err.field} and rerun with resume=true to continue (or add "
+                    "llm.on_budget=fallback to go on with the grounder-only utility)")) from None
+            bar.close()
+        collection.close()
     except BaseException:
         collection.close()
         raise
+    if stage_times is not None:
+        stage_times["train_s"] = round(time.time() - t0, 1)
+    counters = evaluator.counters.as_dict() if evaluator else None
+    if evaluator:
+        evaluator.close()
+    return actor, distiller, reward_norm, history, counters
+
+
+def update(minibatch, loss_mod, distiller, optim, p, *, train_distiller: bool) -> tuple[float, float | None]:
+    """One optimizer step on ``minibatch``: ``lambda_PPO (L_objective + L_critic + L_entropy)``, plus
+    ``lambda_Dis L_Dis`` over the LLM's valid candidates when ``train_distiller``; gradients clipped to
+    ``p.max_grad_norm`` over the actor-critic and the distiller. Returns ``(L_PPO, L_Dis or None)``."""
+    import torch
+
+    from gapl.decision.utility import distiller_loss
+    from gapl.transforms import GRO_EFFECTS_KEY, LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY
+
+    terms = loss_mod(minibatch)
+    l_ppo = terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]
+    total, l_dis = p.lambda_ppo * l_ppo, None
+    if train_distiller:
+        mask = minibatch[LLM_CANDIDATES_KEY] & minibatch[LLM_VALID_KEY].unsqueeze(-1)
+        l_dis = distiller_loss(distiller, minibatch[LLM_EFFECTS_KEY], minibatch[GRO_EFFECTS_KEY], mask)
+        total = total + p.lambda_dis * l_dis
+    optim.zero_grad()
+    total.backward()
+    torch.nn.utils.clip_grad_norm_(list(loss_mod.parameters()) + list(distiller.parameters()), p.max_grad_norm)
+    optim.step()
+    return float(l_ppo.detach()), None if l_dis is None else float(l_dis.detach())
+
+
+def log_batch(batch, batch_idx: int, frames: int, losses_ppo: list[float], losses_dis: list[float], logger,
+              evaluator, *, frames_per_s: float | None) -> dict:
+    """The history row of one batch (losses, episode returns, crashes), logged with the LLM metrics
+    (``gapl.loggers.PPO_METRICS``) at step ``frames``."""
+    shaped = _summary_of(batch, "episode_reward")
+    raw = _summary_of(batch, ("gapl", "episode_env_reward"))
+    crashed = batch["next", "crashed"][batch["next", "done"].squeeze(-1)]
+    row = {"batch": batch_idx, "frames": frames, "loss_ppo": sum(losses_ppo) / len(losses_ppo),
+           "loss_distiller": sum(losses_dis) / len(losses_dis) if losses_dis else None,
+           "episode_return_shaped": shaped.mean().item() if shaped is not None else None,
+           "episode_return_env": (raw if raw is not None else shaped).mean().item() if shaped is not None else None,
+           "episodes": int(batch["next", "done"].sum()), "crashes": int(crashed.sum()),
+           "frames_per_s": frames_per_s}
+    logger.log({**row, **_batch_metrics(row, evaluator)}, step=frames)
+    return row
+
+
+def save_checkpoint(out: Path, *, loss_mod, actor, distiller, optim, collected: dict, batch: int, frames: int,
+                    cfg: TrainRunConfig, history: list[dict], evaluator, curve: list[dict]) -> None:
+    """Write ``<out>/checkpoint.pt`` (the training state, the config, the history and curve rows, the
+    LLM budget spent) and then ``<out>/history.json``, each atomically (:func:`_write`).
+    ``collected``: ``reward_norm`` and ``torch_rng`` as they were after the last finished batch."""
+    import io
+
+    import torch
+
+    buf = io.BytesIO()
+    torch.save({"loss": loss_mod.state_dict(), "actor": actor.state_dict(), "distiller": distiller.state_dict(),
+                "reward_norm": collected["reward_norm"], "optim": optim.state_dict(),
+                "torch_rng": collected["torch_rng"], "batch": batch, "frames": frames, "config": cfg.to_dict(),
+                "history": history, "llm_budget": evaluator.budget.state() if evaluator else None, "curve": curve},
+               buf)
+    _write(out / "checkpoint.pt", buf.getvalue())  # the history inside: a kill before the next line loses no row
+    _write(out / "history.json", json.dumps(history, indent=1).encode())
+
+
+def restore_training_state(state: dict, path: Path, loss_mod, actor, distiller, reward_norm, optim) -> None:
+    """Load a resume state into the models, the optimizer and torch's RNG; a state that does not fit
+    is a :class:`gapl.runs.DamagedFileError` naming ``path``."""
+    import torch
+
+    try:
+        loss_mod.load_state_dict(state["loss"])
+        if "actor" in state:
+            actor.load_state_dict(state["actor"])
+        distiller.load_state_dict(state["distiller"])
+        reward_norm.load_state_dict(state["reward_norm"])
+        optim.load_state_dict(state["optim"])
+        torch.set_rng_state(state["torch_rng"])
+    except (RuntimeError, KeyError, ValueError, TypeError) as err:
+        from gapl.runs import RESUME_FIX, DamagedFileError, error_reason
+
+        raise DamagedFileError(f"{path} does not fit this run's model ({error_reason(err)}): {RESUME_FIX}") from None
+
+
+def sync_run_files(out: Path, history: list[dict], frames: int) -> None:
+    """``history.json`` rewritten from the checkpoint's rows and CSV log rows past ``frames`` dropped
+    (:func:`gapl.runs.truncate_csv_logs`): the files on disk match the checkpoint training goes on from."""
+    from gapl.runs import truncate_csv_logs
+
+    _write(out / "history.json", json.dumps(history, indent=1).encode())
+    if (out / "logs").is_dir():
+        truncate_csv_logs(out / "logs", frames)
 
 
 @contextlib.contextmanager
@@ -192,159 +411,6 @@ def _os_reason(err: OSError) -> str:
     name = _errno.errorcode.get(err.errno, "") if err.errno else ""
     text = err.strerror or (os.strerror(err.errno) if err.errno else str(err))
     return f"{name}: {text}" if name else text
-
-
-def _train_loop(cfg, collection, evaluator, distiller, reward_norm, out, stage_times, resume_state=None, logger=None,
-                evaluate_curve=None):
-    import torch
-    from torchrl.objectives import ClipPPOLoss
-    from torchrl.objectives.value import GAE
-    from tqdm.auto import tqdm
-
-    from gapl.decision.policy import make_actor_critic
-    from gapl.transforms import GRO_EFFECTS_KEY, LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY
-    from gapl.decision.utility import distiller_loss
-
-    p, d = cfg.ppo, cfg.decision
-    uses_llm = evaluator is not None
-    env = collection.env
-    n_obs = env.observation_spec["observation"].shape[-2:]
-    torch.manual_seed(cfg.seed)  # the same initial policy for every preset of a seed (fair ablations)
-    actor, critic = make_actor_critic(env.action_spec, p.seq_len, n_obs[0], n_obs[1], d_model=p.d_model,
-                                      mask_key=LLM_CANDIDATES_KEY if (d.mask_actions and uses_llm) else None)
-    with torch.no_grad():
-        probe = collection.probe()
-        actor(probe)
-        critic(probe)
-    loss_mod = ClipPPOLoss(actor, critic, clip_epsilon=p.clip, entropy_coeff=p.entropy,
-                           normalize_advantage=True, loss_critic_type="smooth_l1")
-    gae = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=critic, average_gae=False)
-    optim = torch.optim.Adam([{"params": loss_mod.parameters(), "lr": p.lr},
-                              {"params": distiller.parameters(), "lr": p.distiller_lr}])
-    state_path = out / "checkpoint.pt"
-    start_batch, frames_done, history, curve = 0, 0, [], []
-    if resume_state is not None:
-        state = resume_state
-        try:
-            loss_mod.load_state_dict(state["loss"])
-            if "actor" in state:
-                actor.load_state_dict(state["actor"])
-            distiller.load_state_dict(state["distiller"])
-            reward_norm.load_state_dict(state["reward_norm"])
-            optim.load_state_dict(state["optim"])
-            torch.set_rng_state(state["torch_rng"])
-        except (RuntimeError, KeyError, ValueError, TypeError) as err:
-            from gapl.runs import RESUME_FIX, DamagedFileError, error_reason
-
-            raise DamagedFileError(f"{state_path} does not fit this run's model ({error_reason(err)}): "
-                                   f"{RESUME_FIX}") from None
-        start_batch, frames_done, history = state["batch"], state["frames"], list(state["history"])
-        curve = list(state.get("curve", []))
-    # the pair on disk matches the checkpoint: history.json restored from it, log rows past it dropped
-    _write(out / "history.json", json.dumps(history, indent=1).encode())
-    from gapl.runs import truncate_csv_logs
-
-    if (out / "logs").is_dir():
-        truncate_csv_logs(out / "logs", frames_done)
-    if evaluate_curve is not None:  # curve.csv = the checkpoint's curve; the initial policy is point 0
-        from gapl.experiments.curves import curve_csv_bytes, curve_due
-
-        if frames_done == 0:
-            curve = [evaluate_curve(actor, 0, 0)]
-        _write(out / "curve.csv", curve_csv_bytes(curve))
-    remaining = p.total_frames - frames_done
-    if logger is None:
-        from gapl.loggers import RunLogger
-
-        logger = RunLogger(cfg.logger, out)  # logs/ (CSV) + the chosen one (docs/logging.md)
-    t0 = time.time()
-    if remaining > 0:
-        collector = collection.collector(actor, p.frames_per_batch, remaining)
-        bar = tqdm(total=p.total_frames, initial=frames_done, unit="frame", desc=f"{cfg.preset} {cfg.scenario}",
-                   disable=not cfg.progress, dynamic_ncols=True)
-        batch_idx = start_batch
-        import copy
-        import io
-
-        from gapl.llm.evaluator import LLMBudgetExceeded
-
-        # what collection changes besides the batch, as it was after the last finished batch (a budget stop saves it)
-        snap = {"reward_norm": copy.deepcopy(reward_norm.state_dict()), "torch_rng": torch.get_rng_state()}
-
-        def save_checkpoint():
-            buf = io.BytesIO()
-            torch.save({"loss": loss_mod.state_dict(), "actor": actor.state_dict(), "distiller": distiller.state_dict(),
-                        "reward_norm": snap["reward_norm"], "optim": optim.state_dict(), "torch_rng": snap["torch_rng"],
-                        "batch": batch_idx, "frames": frames_done, "config": cfg.to_dict(), "history": history,
-                        "llm_budget": evaluator.budget.state() if evaluator else None, "curve": curve}, buf)
-            _write(state_path, buf.getvalue())  # the history inside: a kill before the next line loses no row
-            _write(out / "history.json", json.dumps(history, indent=1).encode())
-
-        try:
-            for batch in collector:
-                batch = collection.postprocess(batch)  # multi_sync: reward stages, LLM counters
-                batch_idx += 1
-                frames_done += batch.numel()
-                with torch.no_grad():
-                    gae(batch)
-                flat = batch.reshape(-1)
-                stats_ppo, stats_dis = [], []
-                for _ in range(p.epochs):
-                    perm = torch.randperm(flat.shape[0])
-                    for i in range(0, flat.shape[0], p.minibatch):
-                        mb = flat[perm[i : i + p.minibatch]]
-                        terms = loss_mod(mb)
-                        l_ppo = terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]
-                        total = p.lambda_ppo * l_ppo
-                        if cfg.preset_spec.trains_distiller:
-                            mask = mb[LLM_CANDIDATES_KEY] & mb[LLM_VALID_KEY].unsqueeze(-1)
-                            l_dis = distiller_loss(distiller, mb[LLM_EFFECTS_KEY], mb[GRO_EFFECTS_KEY], mask)
-                            total = total + p.lambda_dis * l_dis
-                            stats_dis.append(float(l_dis.detach()))
-                        optim.zero_grad()
-                        total.backward()
-                        torch.nn.utils.clip_grad_norm_(list(loss_mod.parameters()) + list(distiller.parameters()),
-                                                       p.max_grad_norm)
-                        optim.step()
-                        stats_ppo.append(float(l_ppo.detach()))
-                shaped = _summary_of(batch, "episode_reward")
-                raw = _summary_of(batch, ("gapl", "episode_env_reward"))
-                crashed = batch["next", "crashed"][batch["next", "done"].squeeze(-1)]
-                row = {"batch": batch_idx, "frames": frames_done, "loss_ppo": sum(stats_ppo) / len(stats_ppo),
-                       "loss_distiller": sum(stats_dis) / len(stats_dis) if stats_dis else None,
-                       "episode_return_shaped": shaped.mean().item() if shaped is not None else None,
-                       "episode_return_env": (raw if raw is not None else shaped).mean().item() if shaped is not None else None,
-                       "episodes": int(batch["next", "done"].sum()), "crashes": int(crashed.sum()),
-                       "frames_per_s": frames_done / max(time.time() - t0, 1e-9) if start_batch == 0 else None}
-                history.append(row)
-                logger.log({**row, **_batch_metrics(row, evaluator)}, step=frames_done)
-                bar.update(batch.numel())
-                bar.set_postfix(ret_env=row["episode_return_env"], ret_shaped=row["episode_return_shaped"])
-                snap = {"reward_norm": copy.deepcopy(reward_norm.state_dict()), "torch_rng": torch.get_rng_state()}
-                point = evaluate_curve is not None and curve_due(frames_done, cfg.eval.every_frames)
-                if point:  # evaluate the current deterministic policy (own env, training's RNG untouched)
-                    curve.append(evaluate_curve(actor, batch_idx, frames_done))
-                if batch_idx % cfg.checkpoint_every == 0 or frames_done >= p.total_frames or point:
-                    save_checkpoint()  # every curve row is in a checkpoint before it is in curve.csv
-                if point:
-                    _write(out / "curve.csv", curve_csv_bytes(curve))
-        except LLMBudgetExceeded as err:
-            bar.close()
-            collection.close()
-            save_checkpoint()  # the state after the last finished batch; the batch in collection is dropped
-            raise LLMBudgetExceeded(err.field, err.limit, err.calls, err.cost_usd, detail=(
-                f"Training stopped during batch {batch_idx + 1}; {state_path} holds batch {batch_idx} ({frames_done} "
-                f"frames): raise {err.field} and rerun with resume=true to continue (or add llm.on_budget=fallback "
-                "to go on with the grounder-only utility)")) from None
-        bar.close()
-        collection.close()
-    else:
-        collection.close()
-    stage_times["train_s"] = round(time.time() - t0, 1)
-    counters = evaluator.counters.as_dict() if evaluator else None
-    if evaluator:
-        evaluator.close()
-    return actor, distiller, reward_norm, history, counters
 
 
 def _batch_metrics(row: dict, evaluator) -> dict:
@@ -532,8 +598,8 @@ def _run_locked(cfg: TrainRunConfig, out: Path, resume_state: dict | None) -> di
     budget = LLMBudget.from_config(llm_cfg, spent_calls=spent.get("calls", 0), spent_cost_usd=spent.get("cost_usd", 0.0))
     logger = RunLogger(cfg.logger, out)  # logs/ (CSV) + the chosen one (docs/logging.md)
     try:
-        actor, distiller, reward_norm, history, train_llm = stage_train(cfg, ckpt, stats, out, times, resume_state,
-                                                                        budget=budget, logger=logger)
+        actor, distiller, reward_norm, history, train_llm = train(cfg, ckpt, stats, out, resume_state=resume_state,
+                                                                  budget=budget, logger=logger, stage_times=times)
         t = time.time()
         episodes, eval_llm = stage_eval(cfg, ckpt, actor, distiller, reward_norm, budget=budget)
         n = len(episodes)

@@ -1,6 +1,6 @@
 # GAPL end to end: warm-up data -> grounder -> joint PPO + distiller training -> evaluation summary.
 # Each stage reuses an existing artifact whose config matches. Small default budget (offline LLM
-# default); the paper-size run: python recipes/gapl_ppo.py budget=paper (see README).
+# default); a paper-size run: README (warmup.samples=24000 ... ppo.total_frames=200000).
 #
 # Every key, its default, its allowed values and what it means: gapl.decision.config.TrainRunConfig
 # (registered in Hydra as gapl_ppo_schema; `python recipes/gapl_ppo.py --cfg job` prints the composed
