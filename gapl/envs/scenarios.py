@@ -216,14 +216,21 @@ class GAPLInfoWrapper(gym.Wrapper):
         return obs, float(reward), bool(terminated), bool(truncated), self._info(info)
 
 
-def make_gym_env(scenario: str, *, fast_sim: bool = True, **knobs: Any) -> GAPLInfoWrapper:
+def make_gym_env(scenario: str, *, fast_sim: bool = True, grid: Any = None, **knobs: Any) -> GAPLInfoWrapper:
     """A gymnasium env for ``scenario`` with GAPL's action set, observation and info keys.
 
     ``fast_sim=True`` builds highway-env's env class with :mod:`gapl.envs.fast_sim`'s exact fast
     paths (same observations, rewards and states bit for bit; refused with ``FastSimUnavailable`` if
     the installed highway-env is not the checked one); ``False`` builds stock highway-env.
+    ``grid`` (``{knob: [values]}`` or a :class:`gapl.envs.grid.EnvGrid`): a
+    :class:`gapl.envs.grid.GridEnvWrapper` that draws one cell of knob values per reset.
     """
     env_id, config = scenario_config(scenario, fast_sim=fast_sim, **knobs)
+    if grid is not None:
+        from gapl.envs.grid import EnvGrid
+
+        grid = EnvGrid.from_mapping(grid, scenario, vehicles_count=config["observation"]["vehicles_count"],
+                                    knobs={k: v for k, v in knobs.items() if k != "vehicles_count"})
     if fast_sim:
         from gapl.envs.fast_sim import fast_env_id
 
@@ -231,6 +238,10 @@ def make_gym_env(scenario: str, *, fast_sim: bool = True, **knobs: Any) -> GAPLI
     env = gym.make(env_id, config=config)
     if env.unwrapped.action_space.n != N_ACTIONS:  # configured on reset; check after one
         env.reset(seed=0)
+    if grid is not None:
+        from gapl.envs.grid import GridEnvWrapper
+
+        return GridEnvWrapper(env, scenario, grid)
     return GAPLInfoWrapper(env, scenario)
 
 
@@ -266,7 +277,12 @@ def make_env(scenario: str, *, seed: int | None = None, device: str = "cpu", **k
 
     genv = make_gym_env(scenario, **knobs)
     env = GymWrapper(genv, categorical_action_encoding=True, device=device)
-    env.set_info_dict_reader(default_info_dict_reader(list(INFO_KEYS), spec=info_spec()))
+    keys, spec = list(INFO_KEYS), info_spec()
+    if knobs.get("grid") is not None:  # the drawn cell (gapl.envs.grid.GRID_INFO_KEYS)
+        from gapl.envs.grid import GRID_INFO_KEYS, grid_info_spec
+
+        keys, spec = keys + list(GRID_INFO_KEYS), grid_info_spec(spec)
+    env.set_info_dict_reader(default_info_dict_reader(keys, spec=spec))
     if seed is not None:
         env.set_seed(seed)
     return env
