@@ -178,6 +178,29 @@ def test_a_training_cell_from_before_env_reward_norm_is_reused_only_as_none(tmp_
     plan.check_existing(cells, keys)
 
 
+def test_cells_made_before_llm_fields_and_env_shift_existed_are_reused(tmp_path):
+    """Cells whose stored config lacks fields added to the recipes since (the llm section's LLMConfig
+    fields, evaluate's env_shift) ran as those fields' values today: the same job, reused."""
+    cells, tables = plan.make_plan(config(tmp_path))
+    keys = plan.needed(cells, tables, ["table1"])
+    train = next(cells[k] for k in keys if cells[k].kind == "train")
+    ev = next(cells[k] for k in keys if cells[k].kind == "eval")
+    old_train = json.loads(json.dumps(train.config))
+    for f in ("backoff", "extra", "max_tokens", "parse_retries", "response_format"):
+        del old_train["llm"][f]
+    old_eval = json.loads(json.dumps(ev.config))
+    assert old_eval.pop("env_shift") is False
+    for c, old in ((train, old_train), (ev, old_eval)):
+        c.dir.mkdir(parents=True)
+        (c.dir / "cell.json").write_text(json.dumps({"config": old}))
+    plan.check_existing(cells, keys)
+    old_train["llm"]["temperature"] = 0.1  # a field the old cell has, set otherwise: another job, no legacy hint
+    (train.dir / "cell.json").write_text(json.dumps({"config": old_train}))
+    with pytest.raises(ConfigError, match=r"fields \['llm.temperature'\] differ\); use another runs= directory or "
+                                          r"delete that cell directory$"):
+        plan.check_existing(cells, keys)
+
+
 def test_warmup_chunks_are_reused_only_for_the_same_identity(tmp_path):
     src, dst, alien = tmp_path / "w40", tmp_path / "w80", tmp_path / "other"
     for d in (src, alien):

@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import json
 import math
@@ -28,6 +29,7 @@ from omegaconf import OmegaConf
 
 from gapl.config import ConfigError, check_choice, check_float, check_int, check_keys, load_recipe_config
 from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM, PRESETS
+from gapl.llm.evaluator import LLMConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = ROOT / "recipes" / "config"
@@ -480,7 +482,7 @@ def check_existing(cells: dict[str, Cell], keys: list[str]) -> None:
                 old, new = ({f: c.get(f) for f in ARTIFACT_FIELDS} for c in (old, new))
             diff = sorted(_diff_keys(old, new))
             if diff:
-                legacy = [f for f in diff if f in LEGACY_VALUES]
+                legacy = [f for f in diff if f in LEGACY_VALUES and not _has_field(old, f)]
                 hint = "".join(f"; it was made before {f} existed, i.e. with {f}={LEGACY_VALUES[f]}: to reuse it add "
                                f"+budgets.<budget>.train_overrides.{f}={LEGACY_VALUES[f]}" for f in legacy)
                 raise ConfigError(f"{cells[k].dir} holds cell {k} made with another config (fields {diff} differ); "
@@ -489,9 +491,22 @@ def check_existing(cells: dict[str, Cell], keys: list[str]) -> None:
 
 ARTIFACT_FIELDS = ("scenario", "env", "warmup", "grounder")
 """The recipe config fields an artifact cell (warm-up + grounder stages) depends on."""
-LEGACY_VALUES = {"decision.env_reward_norm": LEGACY_ENV_REWARD_NORM}
+LEGACY_VALUES = {"decision.env_reward_norm": LEGACY_ENV_REWARD_NORM, "env_shift": False,
+                 **{f"llm.{k}": v for k, v in dataclasses.asdict(LLMConfig()).items()}}
 """Options added to the recipes since cells were first made: a cell config without the key ran as
-this value. Other added keys count as null."""
+this value (``llm.*``: :class:`gapl.llm.evaluator.LLMConfig`'s defaults, which the jobs fill in for
+a field their ``llm`` section lacks; ``env_shift``: evaluation on the checkpoint's own env only).
+Other added keys count as null."""
+
+
+def _has_field(config: dict[str, Any], dotted: str) -> bool:
+    """Whether the nested ``config`` holds the dotted field (``decision.env_reward_norm``)."""
+    node: Any = config
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return False
+        node = node[part]
+    return True
 
 
 def _diff_keys(a, b, prefix=""):
