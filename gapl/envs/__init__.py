@@ -2,6 +2,7 @@
 
 * :mod:`gapl.envs.scenarios`  highway-env configs, observation features, :func:`make_env` (a TorchRL ``GymWrapper``)
 * :mod:`gapl.envs.fast_sim`   the exact fast simulator (``env.fast_sim=true``, bit-identical to stock)
+* :mod:`gapl.envs.grid`       env configurations: shifts between them (evaluation), a per-episode knob grid
 """
 
 from gapl.envs.scenarios import (
