@@ -70,7 +70,7 @@ def best_baseline(stats: Mapping[str, Mapping[str, Stat]], candidates: Iterable[
     then the highest mean ``return_key``.
 
     ``stats[name][metric]`` is an :func:`aggregate`; candidates without a rate are skipped, and a
-    missing success or return counts as worst (results made before success existed: all missing,
+    missing success or return counts as worst (results without a success field: all missing,
     so the collision rate decides). Ties that remain keep the order of ``candidates``.
     """
     best, best_key = None, None
