@@ -131,6 +131,19 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
+def _clear_worker_cache() -> None:
+    """Closes and forgets this process's envs and planners (:func:`run` calls it before evaluating in
+    its own process, so a second run there builds them from its own config)."""
+    for key, value in list(_WORKER.items()):
+        if isinstance(value, tuple) and len(value) == 2 and isinstance(key, str):  # (env, planner) of build
+            for part in value:
+                try:
+                    part.close()
+                except Exception:  # noqa: BLE001 - closing is best effort
+                    pass
+    _WORKER.clear()
+
+
 def build(cfg: dict, seed: int):
     """The env and planner of one seed (cached per process: one per checkpoint)."""
     from gapl.envs import make_gym_env
@@ -408,6 +421,7 @@ def run(cfg: dict) -> dict:
                disable=not cfg["progress"], dynamic_ncols=True)
     if workers == 1:
         _init_worker()
+        _clear_worker_cache()
         for seed, eps in units:
             records += run_unit(cfg, seed, eps)
             _write_episodes(out / "episodes.jsonl", records)
