@@ -18,6 +18,14 @@ Model of one action over the horizon ``T = L * step_seconds``:
   penalty times it, minus a small lane-change cost;
 * energy: sum of squared accelerations (plus steering for a lane change); comfort: minus the sum
   of squared acceleration changes (the prompt's sign).
+
+Batched requests: the handler answers several prompts in one ``litellm.completion`` call when the
+call carries them as :data:`BATCH_PROMPTS_PARAM` (a list of prompt texts; ``messages`` then holds
+the first). The answer has ``n`` choices per prompt, in prompt order (choices ``k*n .. k*n+n-1``
+answer prompt ``k``), and the usage is the sum of the per-prompt usages. A handler that does this
+says so with the class attribute ``answers_batches = True`` (:func:`answers_batches`), and
+:class:`gapl.llm.evaluator.LLMEffectEvaluator` then sends one call per batch of states instead of
+one per state: the same answers and counters, without litellm's per-call overhead for every state.
 """
 
 from __future__ import annotations
@@ -114,6 +122,30 @@ def rule_based_effects(data: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
+BATCH_PROMPTS_PARAM = "gapl_prompts"
+"""``litellm.completion`` argument of a batched request: the prompt texts answered in one call."""
+
+
+def answers_batches(litellm, provider: str) -> bool:
+    """Whether ``provider``'s in-process litellm handler answers batched requests (its
+    ``answers_batches`` class attribute; see the module docstring)."""
+    return any(p.get("provider") == provider and getattr(p.get("custom_handler"), "answers_batches", False)
+               for p in litellm.custom_provider_map)
+
+
+def _rule_based_answer(prompt: str) -> str:
+    """The rule-based backend's answer text to one prompt."""
+    from gapl.llm.prompt import extract_online_data
+
+    try:
+        data = extract_online_data(prompt)
+        effects = rule_based_effects(data)
+        wrapped = "{\"effects\"" in prompt or '"effects": [...]' in prompt
+        return json.dumps({"effects": effects} if wrapped else effects)
+    except (ValueError, KeyError) as err:
+        return f"cannot read the online data: {err}"
+
+
 _REGISTERED = False
 
 
@@ -126,28 +158,25 @@ def register_backends() -> None:
     from litellm import CustomLLM
     from litellm.types.utils import Choices, Message, Usage
 
-    from gapl.llm.prompt import extract_online_data
-
     class RuleBasedEffectLLM(CustomLLM):
-        """litellm provider ``gapl-rules``: answers the GAPL prompt with :func:`rule_based_effects`."""
+        """litellm provider ``gapl-rules``: answers the GAPL prompt with :func:`rule_based_effects`;
+        one prompt per call, or the prompts of a batched request (:data:`BATCH_PROMPTS_PARAM`)."""
+
+        answers_batches = True
 
         def completion(self, model, messages, api_base, custom_prompt_dict, model_response, print_verbose,
                        encoding, api_key, logging_obj, optional_params, *args, **kwargs):
-            prompt = messages[-1]["content"]
-            try:
-                data = extract_online_data(prompt)
-                effects = rule_based_effects(data)
-                wrapped = "{\"effects\"" in prompt or '"effects": [...]' in prompt
-                text = json.dumps({"effects": effects} if wrapped else effects)
-            except (ValueError, KeyError) as err:
-                text = f"cannot read the online data: {err}"
+            prompts = optional_params.get(BATCH_PROMPTS_PARAM) or [messages[-1]["content"]]
             n = int(optional_params.get("n", 1) or 1)
-            model_response.choices = [
-                Choices(index=i, message=Message(role="assistant", content=text), finish_reason="stop") for i in range(n)
-            ]
+            choices, prompt_tokens, completion_tokens = [], 0, 0
+            for k, prompt in enumerate(prompts):
+                text = _rule_based_answer(prompt)
+                choices += [Choices(index=k * n + i, message=Message(role="assistant", content=text),
+                                    finish_reason="stop") for i in range(n)]
+                prompt_tokens += len(prompt) // 4
+                completion_tokens += len(text) // 4
+            model_response.choices = choices
             model_response.model = f"gapl-rules/{model}"
-            prompt_tokens = len(prompt) // 4
-            completion_tokens = len(text) // 4
             model_response.usage = Usage(prompt_tokens=prompt_tokens, completion_tokens=completion_tokens,
                                          total_tokens=prompt_tokens + completion_tokens)
             return model_response

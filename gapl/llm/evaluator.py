@@ -5,6 +5,11 @@ prompts from the persistent cache, sends the misses **concurrently** (a batch of
 one round trip, not four), asks for ``n_samples`` answers per prompt (the paper averages 3
 queries; sent as ``n`` choices of one call where the provider supports ``n``, else as separate
 calls), validates them strictly (:mod:`gapl.llm.parsing`) and averages the valid ones.
+For an in-process backend that answers batched requests (``gapl-rules``:
+:func:`gapl.llm.backends.answers_batches`) the misses of one batch go to litellm as **one** call
+carrying all their prompts, instead of one call per state: the answers, the cache rows and every
+counter are the ones of one call per state (``calls`` counts each prompt of a batched call, as the
+budget does), only litellm's per-call overhead is paid once per batch.
 
 Failures: transport errors (timeouts, 429 with Retry-After, 5xx, refused connections) are retried
 up to ``num_retries`` times with exponential backoff; ``timeout`` bounds each request as a whole
@@ -50,6 +55,7 @@ import numpy as np
 import gapl.llm  # noqa: F401  (sets LITELLM_LOCAL_MODEL_COST_MAP before litellm is imported)
 from gapl.actions import N_ACTIONS
 from gapl.config import ConfigError, check_choice, check_float, check_int
+from gapl.llm.backends import BATCH_PROMPTS_PARAM, answers_batches
 from gapl.llm.cache import ResponseCache, cache_key
 from gapl.llm.parsing import DEFAULT_MAX_ANSWER_CHARS, parse_effects
 from gapl.llm.prompt import build_prompt
@@ -251,6 +257,18 @@ class LLMBudget:
                 raise _BudgetReached(err)
             self.calls += 1
 
+    def reserve_many(self, k: int) -> tuple[int, "_BudgetReached | None"]:
+        """Count up to ``k`` calls about to be sent, in order, as :meth:`reserve` would one by one:
+        ``(granted, None)`` when all ``k`` are granted, else ``(granted, refusal)`` with the
+        :class:`_BudgetReached` of the first refused call."""
+        with self._lock:
+            for granted in range(k):
+                err = self._exceeded()
+                if err is not None:
+                    return granted, _BudgetReached(err)
+                self.calls += 1
+            return k, None
+
     def add_cost(self, cost_usd: float) -> None:
         with self._lock:
             self.cost_usd += float(cost_usd)
@@ -270,7 +288,7 @@ class LLMFailureRatioError(ConfigError):
 @dataclass
 class LLMCounters:
     steps: int = 0  # states evaluated (decision steps x envs)
-    calls: int = 0  # litellm.completion invocations, retries included
+    calls: int = 0  # model requests (litellm.completion invocations; each prompt of a batched one), retries included
     cache_hits: int = 0
     cache_misses: int = 0
     cache_unreadable: int = 0  # cached rows that could not be read (damaged): counted as misses too
@@ -475,6 +493,8 @@ class LLMEffectEvaluator:
         self.cache = ResponseCache(config.cache_path) if config.cache_path else None
         self.json_object = self._use_json_object()
         self.use_n = self._supports_n()
+        # one litellm call per batch of states (all choices in one answer), see the module docstring
+        self.batch_requests = answers_batches(litellm, config.provider) and (self.use_n or config.n_samples == 1)
         self._pool = cf.ThreadPoolExecutor(config.concurrency, thread_name_prefix="gapl-llm")
         self._recent: collections.deque[bool] = collections.deque(maxlen=config.failure_window)  # True = fallback
 
@@ -489,8 +509,8 @@ class LLMEffectEvaluator:
         return "n" in (self._supported_params() or [])
 
     # ----------------------------------------------------------- one request
-    def _request(self, messages: list[dict], n: int) -> tuple[list[str], dict]:
-        """One litellm call with bounded retries; returns (choice texts, usage)."""
+    def _kwargs(self, messages: list[dict], n: int) -> dict[str, Any]:
+        """The ``litellm.completion`` arguments of one request."""
         cfg = self.config
         kwargs: dict[str, Any] = dict(model=cfg.model, messages=messages, temperature=cfg.temperature,
                                       max_tokens=cfg.max_tokens, timeout=cfg.timeout, num_retries=0, **cfg.extra)
@@ -500,6 +520,42 @@ class LLMEffectEvaluator:
             kwargs["response_format"] = {"type": "json_object"}
         if cfg.api_base:
             kwargs["api_base"] = cfg.api_base
+        return kwargs
+
+    def _retry_delay(self, err: Exception, attempt: int) -> float | None:
+        """Seconds to wait before retrying after transport error ``err`` on try ``attempt`` (0-based),
+        or None when it is not retried (not retryable, or ``num_retries`` spent)."""
+        cfg = self.config
+        if not _is_retryable(err) or attempt >= cfg.num_retries:
+            return None
+        delay = cfg.backoff * (2**attempt)
+        ra = _retry_after(err)
+        if ra is not None:
+            delay = max(delay, min(ra, 30.0))
+        log.warning("LLM call failed (%s), retry %d/%d in %.1fs", describe_error(err, 200), attempt + 1,
+                    cfg.num_retries, delay)
+        return delay
+
+    def _account(self, resp: Any, t0: float) -> None:
+        """Count an answered call's latency, tokens and cost (litellm's ``completion_cost``)."""
+        usage = getattr(resp, "usage", None)
+        cost = 0.0
+        if self.config.provider not in OFFLINE_PROVIDERS:
+            try:
+                cost = float(self.litellm.completion_cost(completion_response=resp) or 0.0)
+            except Exception:  # noqa: BLE001 - price unknown
+                cost = 0.0
+        with self._lock:
+            self.counters.latency_s += time.perf_counter() - t0
+            self.counters.prompt_tokens += int(getattr(usage, "prompt_tokens", 0) or 0)
+            self.counters.completion_tokens += int(getattr(usage, "completion_tokens", 0) or 0)
+            self.counters.cost_usd += cost
+        self.budget.add_cost(cost)
+
+    def _request(self, messages: list[dict], n: int) -> tuple[list[str], dict]:
+        """One litellm call with bounded retries; returns (choice texts, usage)."""
+        cfg = self.config
+        kwargs = self._kwargs(messages, n)
         attempt = 0
         while True:
             self.budget.reserve()  # raises _BudgetReached when a cap refuses this call
@@ -512,32 +568,58 @@ class LLMEffectEvaluator:
                 with self._lock:
                     self.counters.latency_s += time.perf_counter() - t0
                     self.counters.transport_errors += 1
-                if not _is_retryable(err) or attempt >= cfg.num_retries:
+                delay = self._retry_delay(err, attempt)
+                if delay is None:
                     raise
-                delay = cfg.backoff * (2**attempt)
-                ra = _retry_after(err)
-                if ra is not None:
-                    delay = max(delay, min(ra, 30.0))
-                log.warning("LLM call failed (%s), retry %d/%d in %.1fs", describe_error(err, 200), attempt + 1,
-                            cfg.num_retries, delay)
                 time.sleep(delay)
                 attempt += 1
                 continue
             texts = [(c.message.content or "") for c in resp.choices]
-            usage = getattr(resp, "usage", None)
-            cost = 0.0
-            if cfg.provider not in OFFLINE_PROVIDERS:
-                try:
-                    cost = float(self.litellm.completion_cost(completion_response=resp) or 0.0)
-                except Exception:  # noqa: BLE001 - price unknown
-                    cost = 0.0
+            self._account(resp, t0)
+            return texts, {"prompt_tokens": getattr(getattr(resp, "usage", None), "prompt_tokens", 0)}
+
+    def _request_batch(self, prompts: list[str], n: int) -> tuple[list[list[str]], _BudgetReached | None]:
+        """One batched litellm call for ``prompts`` (a backend that answers batches), with the retries of
+        :meth:`_request`; every prompt counts as one call against the counters and the budget, as
+        ``len(prompts)`` separate requests would.
+
+        Returns:
+            the ``n`` choice texts of each of the first ``len(texts)`` prompts, and the budget refusal
+            of the rest (None when every prompt was sent).
+
+        Raises:
+            whatever the last try raised, once the transport retries are spent.
+        """
+        attempt, refused = 0, None
+        while True:
+            granted, refusal = self.budget.reserve_many(len(prompts))
+            if refusal is not None:  # the prompts from the first refused one on are not sent
+                prompts, refused = prompts[:granted], refusal
+            if not prompts:
+                return [], refused
+            kwargs = self._kwargs([{"role": "user", "content": prompts[0]}], n)
+            kwargs[BATCH_PROMPTS_PARAM] = prompts
+            t0 = time.perf_counter()
             with self._lock:
-                self.counters.latency_s += time.perf_counter() - t0
-                self.counters.prompt_tokens += int(getattr(usage, "prompt_tokens", 0) or 0)
-                self.counters.completion_tokens += int(getattr(usage, "completion_tokens", 0) or 0)
-                self.counters.cost_usd += cost
-            self.budget.add_cost(cost)
-            return texts, {"prompt_tokens": getattr(usage, "prompt_tokens", 0)}
+                self.counters.calls += len(prompts)
+            try:
+                resp = _completion(self.litellm, kwargs, self.config.timeout)
+                if len(resp.choices) != len(prompts) * n:
+                    raise RuntimeError(f"a batched answer of {len(resp.choices)} choices to {len(prompts)} prompts "
+                                       f"x n={n}")
+            except Exception as err:  # noqa: BLE001 - classified below
+                with self._lock:
+                    self.counters.latency_s += time.perf_counter() - t0
+                    self.counters.transport_errors += len(prompts)
+                delay = self._retry_delay(err, attempt)
+                if delay is None:
+                    raise
+                time.sleep(delay)
+                attempt += 1
+                continue
+            texts = [(c.message.content or "") for c in resp.choices]
+            self._account(resp, t0)
+            return [texts[k * n:(k + 1) * n] for k in range(len(prompts))], refused
 
     def _sample(self, messages: list[dict]) -> list[str]:
         n = self.config.n_samples
@@ -553,6 +635,44 @@ class LLMEffectEvaluator:
         """Effects of one answer; any exception means an invalid answer (the caller counts it)."""
         return parse_effects(text, max_chars=self.config.max_answer_chars)[0]
 
+    def _parse_all(self, texts: list[str]) -> list[np.ndarray]:
+        """:meth:`_parse` of every text (a text repeated among them is parsed once); raises on the first
+        invalid one."""
+        seen: dict[str, np.ndarray] = {}
+        out = []
+        for t in texts:
+            if t not in seen:
+                seen[t] = self._parse(t)
+            out.append(seen[t])
+        return out
+
+    def _valid_answers(self, texts: list[str]) -> tuple[list[np.ndarray], list[str]]:
+        """The effects and texts of the answers among ``texts`` that validate; each invalid one is
+        counted in ``parse_failures`` and logged (a text repeated among them is parsed once)."""
+        good, valid_texts, seen = [], [], {}
+        for t in texts:
+            if t not in seen:
+                try:
+                    seen[t] = self._parse(t)
+                except Exception as err:  # noqa: BLE001 - whatever goes wrong, an invalid answer
+                    seen[t] = err
+            result = seen[t]
+            if isinstance(result, Exception):
+                with self._lock:
+                    self.counters.parse_failures += 1
+                log.info("invalid LLM answer: %s", describe_error(result, 300))
+            else:
+                good.append(result)
+                valid_texts.append(t)
+        return good, valid_texts
+
+    def _key(self, prompt: str) -> str:
+        """The cache key of ``prompt``: the model, the message and the sampling parameters."""
+        cfg = self.config
+        params = {"temperature": cfg.temperature, "max_tokens": cfg.max_tokens, "n": cfg.n_samples,
+                  "json_object": self.json_object, "api_base": cfg.api_base}
+        return cache_key(cfg.model, [{"role": "user", "content": prompt}], params)
+
     def _cached(self, key: str) -> np.ndarray | None:
         """The cached effects of ``key``, or None: not cached, or a row that cannot be read (damaged
         bytes, texts that no longer validate): then a counted miss, and the row is replaced."""
@@ -562,7 +682,7 @@ class LLMEffectEvaluator:
                 texts = value["texts"]
                 if not isinstance(texts, list) or not texts:
                     raise ValueError("no texts")
-                return np.mean([self._parse(t) for t in texts], axis=0)
+                return np.mean(self._parse_all(texts), axis=0)
             except Exception as err:  # noqa: BLE001 - a damaged row is a miss, never a crash
                 self.cache.discard(key, f"the cached answer does not validate ({describe_error(err, 120)})")
                 unreadable = True
@@ -580,45 +700,57 @@ class LLMEffectEvaluator:
         ``on_budget=stop`` raises :class:`LLMBudgetExceeded`)."""
         cfg = self.config
         messages = [{"role": "user", "content": prompt}]
-        params = {"temperature": cfg.temperature, "max_tokens": cfg.max_tokens, "n": cfg.n_samples,
-                  "json_object": self.json_object, "api_base": cfg.api_base}
-        key = cache_key(cfg.model, messages, params)
-        cached = self._cached(key) if self.cache is not None else None
+        key = self._key(prompt)
+        cached = self._lookup(key)
         if cached is not None:
-            with self._lock:
-                self.counters.cache_hits += 1
             return cached, True, False
-        with self._lock:
-            self.counters.cache_misses += 1
         for _ in range(cfg.parse_retries + 1):
             try:
                 texts = self._sample(messages)
             except _BudgetReached as reached:
-                if cfg.on_budget == "stop":
-                    raise reached.error from None
-                with self._lock:
-                    self.counters.budget_fallbacks += 1
-                    n_budget = self.counters.budget_fallbacks
-                if n_budget == 1:
-                    log.warning("%s: llm.on_budget=fallback, so the states that need an LLM call get the marked "
-                                "fallback (grounder-only utility) from now on", reached.error.args[0].split(";")[0])
-                return np.zeros((N_ACTIONS, 4)), False, True
+                return self._budget_fallback(reached)
             except Exception as err:  # noqa: BLE001 - retries exhausted
                 log.warning("LLM request failed after retries: %s", describe_error(err, 300))
                 break
-            good, valid_texts = [], []
-            for t in texts:
-                try:
-                    good.append(self._parse(t))
-                    valid_texts.append(t)
-                except Exception as err:  # noqa: BLE001 - whatever goes wrong, an invalid answer
-                    with self._lock:
-                        self.counters.parse_failures += 1
-                    log.info("invalid LLM answer: %s", describe_error(err, 300))
-            if good:
-                if self.cache is not None:
-                    self.cache.put(key, cfg.model, {"texts": valid_texts})
-                return np.mean(good, axis=0), True, False
+            result = self._answered(key, texts)
+            if result is not None:
+                return result
+        return self._fallback()
+
+    def _lookup(self, key: str) -> np.ndarray | None:
+        """The cached effects of ``key`` (a counted hit) or None (a counted miss)."""
+        cached = self._cached(key) if self.cache is not None else None
+        with self._lock:
+            if cached is not None:
+                self.counters.cache_hits += 1
+            else:
+                self.counters.cache_misses += 1
+        return cached
+
+    def _answered(self, key: str, texts: list[str]) -> tuple[np.ndarray, bool, bool] | None:
+        """The result of the answers ``texts`` to the prompt of ``key`` (valid ones cached), or None
+        when none validates."""
+        good, valid_texts = self._valid_answers(texts)
+        if not good:
+            return None
+        if self.cache is not None:
+            self.cache.put(key, self.config.model, {"texts": valid_texts})
+        return np.mean(good, axis=0), True, False
+
+    def _budget_fallback(self, reached: _BudgetReached) -> tuple[np.ndarray, bool, bool]:
+        """A budget cap refused the state's call: raise (``on_budget=stop``) or the counted fallback."""
+        if self.config.on_budget == "stop":
+            raise reached.error from None
+        with self._lock:
+            self.counters.budget_fallbacks += 1
+            n_budget = self.counters.budget_fallbacks
+        if n_budget == 1:
+            log.warning("%s: llm.on_budget=fallback, so the states that need an LLM call get the marked "
+                        "fallback (grounder-only utility) from now on", reached.error.args[0].split(";")[0])
+        return np.zeros((N_ACTIONS, 4)), False, True
+
+    def _fallback(self) -> tuple[np.ndarray, bool, bool]:
+        """The marked fallback of a state without a valid answer, counted and logged."""
         with self._lock:
             self.counters.fallbacks += 1
             n_fallbacks = self.counters.fallbacks
@@ -631,13 +763,50 @@ class LLMEffectEvaluator:
                 self.counters.transport_errors, self.counters.parse_failures)
         return np.zeros((N_ACTIONS, 4)), False, False
 
+    def _evaluate_batch(self, prompts: list[str]) -> list[tuple[np.ndarray, bool, bool]]:
+        """:meth:`_evaluate_prompt` of each of ``prompts`` (distinct), with the misses sent as batched
+        calls (:meth:`_request_batch`): one per round of answers, ``parse_retries`` more rounds for
+        the prompts whose answers did not validate. Same results and counters as one
+        :meth:`_evaluate_prompt` per prompt."""
+        cfg = self.config
+        keys = [self._key(p) for p in prompts]
+        results: list[tuple[np.ndarray, bool, bool] | None] = [None] * len(prompts)
+        pending = []
+        for i, key in enumerate(keys):
+            cached = self._lookup(key)
+            if cached is not None:
+                results[i] = (cached, True, False)
+            else:
+                pending.append(i)
+        for _ in range(cfg.parse_retries + 1):
+            if not pending:
+                break
+            try:
+                answers, refused = self._request_batch([prompts[i] for i in pending], cfg.n_samples)
+            except Exception as err:  # noqa: BLE001 - retries exhausted
+                log.warning("LLM request failed after retries: %s", describe_error(err, 300))
+                break
+            sent, not_sent, pending = pending[:len(answers)], pending[len(answers):], []
+            for i, texts in zip(sent, answers):
+                results[i] = self._answered(keys[i], texts)
+                if results[i] is None:
+                    pending.append(i)
+            for i in not_sent:  # refused by a budget cap: raise (on_budget=stop) or the budget fallback
+                results[i] = self._budget_fallback(refused)
+        for i in pending:
+            results[i] = self._fallback()
+        return results
+
     def evaluate(self, online_data: list[dict], horizon: int) -> tuple[np.ndarray, np.ndarray]:
         """Effects ``[B, 5, 4]`` and validity ``[B]`` for a batch of online-data dicts."""
         prompts = [build_prompt(d, horizon, json_object=self.json_object) for d in online_data]
         with self._lock:
             self.counters.steps += len(prompts)
         unique = list(dict.fromkeys(prompts))  # identical states in one batch: one request
-        results = dict(zip(unique, self._pool.map(self._evaluate_prompt, unique)))
+        if self.batch_requests:
+            results = dict(zip(unique, self._evaluate_batch(unique)))
+        else:
+            results = dict(zip(unique, self._pool.map(self._evaluate_prompt, unique)))
         effects = np.stack([results[p][0] for p in prompts]).astype(np.float32)
         valid = np.array([results[p][1] for p in prompts], dtype=bool)
         self._recent.extend(not results[p][1] for p in unique if not results[p][2])  # budget fallbacks: not failures
