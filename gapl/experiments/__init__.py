@@ -11,4 +11,6 @@
 * :mod:`gapl.experiments.results`       per-seed values from the cells' results, each table's rows
 * :mod:`gapl.experiments.plots`         the PNGs (training curves, Fig. 3, Appendix F, case study)
 * :mod:`gapl.experiments.report`        ``tables.md`` and ``results.json``
+* :mod:`gapl.experiments.env_sensitivity`  the environment-sensitivity table: methods evaluated on each cell
+  of the lanes x density grid (``env_shift=true``), heat map
 """
