@@ -1,4 +1,4 @@
-"""The run directory of ``recipes/gapl_ppo.py``: reading its checkpoint and history with clear errors.
+"""The run directory of the main job (``recipes/gapl_ppo.py``): reading its checkpoint and history with clear errors.
 
 A run directory (``out=``) holds ``checkpoint.pt`` (the training state, the run's config and its
 history: one row per PPO batch up to the checkpoint), ``history.json`` (a readable copy of that
@@ -8,9 +8,11 @@ the checkpoint also holds the learning ``curve`` (one row per evaluation point u
 and ``curve.csv`` is rewritten from it on resume (:mod:`gapl.experiments.curves`).
 
 Every reader of a run's checkpoint (the resume of the main job, ``gapl.evaluation.planners``,
-``gapl.evaluation.shaped_return``, ``recipes/evaluate.py``) goes through :func:`load_run_checkpoint`, so a
-truncated or garbage file is a :class:`DamagedFileError` (a ``ConfigError``: recipes print
-``error: ...`` and exit with code 2) naming the file and what to do, never a raw unpickling error.
+``gapl.evaluation.shaped_return``, ``gapl.evaluation.evaluate``) goes through :func:`load_run_checkpoint`
+(or :class:`RunCheckpoint`, which wraps it and reads the stored config as a
+:class:`gapl.decision.config.TrainRunConfig`), so a truncated or garbage file is a :class:`DamagedFileError`
+(a ``ConfigError``: recipes print ``error: ...`` and exit with code 2) naming the file and what to do,
+never a raw unpickling error.
 
 Example:
     >>> from gapl.runs import load_run_checkpoint
@@ -163,3 +165,52 @@ def truncate_csv_logs(directory: str | os.PathLike, max_step: int) -> int:
             dropped += len(lines) - len(keep)
             atomic_write_bytes(path, "".join(keep).encode())
     return dropped
+
+
+class RunCheckpoint:
+    """A run's ``checkpoint.pt``, read once by :func:`load_run_checkpoint`: the one reader of a run's
+    checkpoint and its stored config.
+
+    Attributes:
+        path: the file.
+        state: the whole state dict (``loss``, ``actor``, ``distiller``, ``reward_norm``, ``optim``,
+            ``torch_rng``, ``batch``, ``frames``, ``config``, ``history``, ``llm_budget``, ``curve``).
+
+    Example:
+        >>> ck = RunCheckpoint.load("runs/gapl_ppo/highway-gapl-s0/checkpoint.pt", fix=EVAL_FIX)  # doctest: +SKIP
+        >>> ck.config.preset_spec.uses_llm, ck.frames  # doctest: +SKIP
+        (True, 4096)
+    """
+
+    def __init__(self, path: str | os.PathLike, state: dict[str, Any]):
+        self.path, self.state = Path(path), state
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, *, fix: str) -> RunCheckpoint:
+        """:func:`load_run_checkpoint` of ``path`` (``DamagedFileError`` naming it and ``fix``)."""
+        return cls(path, load_run_checkpoint(path, fix=fix))
+
+    @property
+    def raw_config(self) -> dict[str, Any]:
+        """The config dict as the run stored it."""
+        return self.state["config"]
+
+    @property
+    def config(self):
+        """The stored config as a :class:`gapl.decision.config.TrainRunConfig` (read as written:
+        :meth:`~gapl.decision.config.TrainRunConfig.from_stored`)."""
+        from gapl.decision.config import TrainRunConfig
+
+        return TrainRunConfig.from_stored(self.raw_config)
+
+    @property
+    def batch(self) -> int:
+        return self.state["batch"]
+
+    @property
+    def frames(self) -> int:
+        return self.state["frames"]
+
+    def missing(self, keys) -> list[str]:
+        """The ``keys`` the state lacks (e.g. :data:`gapl.decision.train.RESUME_STATE_KEYS`)."""
+        return [k for k in keys if k not in self.state]

@@ -162,3 +162,22 @@ def test_shaped_reward_defaults_are_written_once():
     for path in ("gapl/decision/pipeline.py", "gapl/decision/transforms.py", "gapl/decision/config.py"):
         text = (ROOT / path).read_text()
         assert "0.3, 0.6, 0.1" not in text and "= 0.9" not in text, path
+
+
+def test_run_checkpoint_reads_the_stored_config(tmp_path):
+    import torch
+
+    from gapl.runs import EVAL_FIX, DamagedFileError, RunCheckpoint
+
+    path = tmp_path / "checkpoint.pt"
+    torch.save({"config": {"scenario": "merge", "preset": "wo_llm", "decision": {"w_llm": 0.3}, "gone": 1},
+                "batch": 2, "frames": 64}, path)
+    ck = RunCheckpoint.load(path, fix=EVAL_FIX)
+    assert (ck.batch, ck.frames, ck.missing(("batch", "optim"))) == (2, 64, ["optim"])
+    cfg = ck.config
+    assert cfg.preset_spec.uses_grounder and not cfg.preset_spec.uses_llm
+    assert cfg.decision.env_reward_norm == "none"  # a stored config without the key: the identity Nor(r_env)
+    assert cfg.out == "runs/gapl_ppo/merge-wo_llm-s0"
+    path.write_bytes(b"garbage")
+    with pytest.raises(DamagedFileError, match="is damaged"):
+        RunCheckpoint.load(path, fix=EVAL_FIX)

@@ -19,7 +19,7 @@ import json
 import time
 from pathlib import Path
 
-from gapl.decision.config import MAX_NUM_ENVS, MAX_TOTAL_FRAMES, TrainRunConfig  # noqa: F401  (re-exported)
+from gapl.decision.config import TrainRunConfig
 
 
 def as_config(cfg: dict | TrainRunConfig) -> TrainRunConfig:
@@ -107,7 +107,7 @@ def load_resume_state(cfg: TrainRunConfig, out: Path) -> dict | None:
     import logging
 
     from gapl.config import ConfigError
-    from gapl.runs import RESUME_FIX, config_differences, load_run_checkpoint, read_history
+    from gapl.runs import RESUME_FIX, RunCheckpoint, config_differences, read_history
 
     state_path = out / "checkpoint.pt"
     if not cfg.resume:
@@ -116,12 +116,13 @@ def load_resume_state(cfg: TrainRunConfig, out: Path) -> dict | None:
         logging.getLogger("gapl.gapl_ppo").warning(
             "resume=true: nothing to resume, %s does not exist; training from scratch", state_path)
         return None
-    state = load_run_checkpoint(state_path, fix=RESUME_FIX)
-    missing = [k for k in RESUME_STATE_KEYS if k not in state]
+    stored = RunCheckpoint.load(state_path, fix=RESUME_FIX)
+    missing = stored.missing(RESUME_STATE_KEYS)
     if missing:
         raise ConfigError(f"{state_path} is not a complete recipes/gapl_ppo.py checkpoint (missing {missing}): "
                           f"{RESUME_FIX}")
-    diffs = config_differences(state["config"], cfg.to_dict())
+    state = stored.state
+    diffs = config_differences(stored.raw_config, cfg.to_dict())
     if diffs:
         raise ConfigError(f"resume=true: {state_path} was written with another config (checkpoint -> now: "
                           f"{'; '.join(diffs)}); resume with the checkpoint's values, choose another out=, or run "
