@@ -52,6 +52,11 @@ class EnvConfig:
     vehicles_count: int = option(WarmupConfig.vehicles_count, "N, observed vehicles (ego included)", min=2, max=50)
     knobs: dict = option(default_factory=dict, doc="further scenario knobs: lanes_count, vehicles_density, ... "
                                                    "(gapl.envs.scenario_config)")
+    grid: dict | None = option(None, "train over a grid of knob values, one cell drawn per episode from the env's "
+                               "seed (gapl.envs.grid.EnvGrid), e.g. {lanes_count: [2, 3, 4], vehicles_density: [2, 3]} "
+                               "(the paper's, gapl.envs.grid.PAPER_GRID); knobs: lanes_count, vehicles_density "
+                               "(highway), not also in env.knobs; the warm-up data, the final evaluation and the curve "
+                               "points are drawn over the same grid; null: every episode at env.knobs")
 
 
 @dataclass(frozen=True)
@@ -67,8 +72,9 @@ class WarmupStage:
 
     def config(self, scenario: str, env: EnvConfig) -> WarmupConfig:
         """The warm-up job's config of this stage (validates horizon, num_rollouts, the scenario and its knobs)."""
+        knobs = dict(env.knobs) if env.grid is None else {**env.knobs, "grid": dict(env.grid)}
         return WarmupConfig(scenario=scenario, samples=self.samples, horizon=self.horizon,
-                            num_rollouts=self.num_rollouts, vehicles_count=env.vehicles_count, env=dict(env.knobs),
+                            num_rollouts=self.num_rollouts, vehicles_count=env.vehicles_count, env=knobs,
                             workers=self.workers, seed=0, out=self.out)
 
 
@@ -219,10 +225,24 @@ class TrainRunConfig:
 
     def check(self) -> None:
         """Rules about several fields (each value alone is checked by its field's metadata)."""
+        check_env_grid(self)
         check_stage_configs(self)
         check_preset_weights(self)
         check_curve(self)
         check_collector(self)
+
+
+def check_env_grid(cfg: TrainRunConfig) -> None:
+    """``env.grid`` is a valid :class:`gapl.envs.grid.EnvGrid` for the scenario, ``env.vehicles_count`` and
+    ``env.knobs`` (``ConfigError`` naming ``env.grid.<knob>`` and the allowed values); it is kept as
+    ``{knob: [values]}`` (plain lists, as a checkpoint stores it)."""
+    if cfg.env.grid is None:
+        return
+    from gapl.envs.grid import EnvGrid
+
+    grid = EnvGrid.from_mapping(cfg.env.grid, cfg.scenario, vehicles_count=cfg.env.vehicles_count,
+                                knobs=cfg.env.knobs, field="env.grid")
+    object.__setattr__(cfg.env, "grid", grid.to_mapping())  # frozen dataclass, as check_config does
 
 
 def check_stage_configs(cfg: TrainRunConfig) -> None:

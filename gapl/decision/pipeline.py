@@ -109,6 +109,7 @@ def make_gapl_env(
     seq_len: int = 4,
     vehicles_count: int = 10,
     env_knobs: dict[str, Any] | None = None,
+    env_grid: dict[str, Any] | None = None,
     seed: int | None = None,
     evaluator=None,
     batched: str = "parallel",
@@ -124,6 +125,9 @@ def make_gapl_env(
     DistillerTransform and ShapedRewardTransform (``reward`` stays the env reward, summed into
     ``("gapl", "episode_env_reward")``): the env side of :class:`TrainingCollection`'s
     ``multi_sync`` collection, whose :class:`RewardStages` apply them in the main process.
+    ``env_grid`` (``{knob: [values]}``, :class:`gapl.envs.grid.EnvGrid`): each env draws one cell per
+    episode from its seed (:class:`gapl.envs.grid.GridEnvWrapper`; the td carries
+    :data:`gapl.envs.grid.GRID_INFO_KEYS`); ``None``: every episode at ``env_knobs``.
     """
     from torchrl.envs import (
         CatFrames, Compose, ParallelEnv, RewardSum, SerialEnv, StepCounter, TransformedEnv, UnsqueezeTransform,
@@ -137,6 +141,8 @@ def make_gapl_env(
     )
 
     knobs = dict(vehicles_count=vehicles_count, **(env_knobs or {}))
+    if env_grid is not None:
+        knobs["grid"] = env_grid
     create = functools.partial(make_env, scenario, **knobs)
     check_choice("batched", batched, ("parallel", "serial"))
     if num_envs == 1:
@@ -203,7 +209,7 @@ def make_gapl_env_from_config(cfg, grounder_checkpoint, distiller, reward_norm, 
         distiller=distiller, reward_norm=reward_norm, alpha=d.alpha, utility_baseline=d.utility_baseline,
         env_reward_norm=d.env_reward_norm, update_reward_norm=update_reward_norm, weights=d.weights,
         top_n=d.top_n, horizon=cfg.warmup.horizon, seq_len=cfg.ppo.seq_len,
-        vehicles_count=cfg.env.vehicles_count, env_knobs=dict(cfg.env.knobs), seed=seed,
+        vehicles_count=cfg.env.vehicles_count, env_knobs=dict(cfg.env.knobs), env_grid=cfg.env.grid, seed=seed,
         evaluator=evaluator, batched=batched, reward_stages=reward_stages)
 
 

@@ -319,7 +319,11 @@ def update(minibatch, loss_mod, distiller, optim, p, *, train_distiller: bool) -
 def log_batch(batch, batch_idx: int, frames: int, losses_ppo: list[float], losses_dis: list[float], logger,
               evaluator, *, frames_per_s: float | None) -> dict:
     """The history row of one batch (losses, episode returns, crashes), logged with the LLM metrics
-    (``gapl.loggers.PPO_METRICS``) at step ``frames``."""
+    (``gapl.loggers.PPO_METRICS``) at step ``frames``.
+
+    A batch of grid envs (``env.grid``: the td has ``("next", "grid_cell")``) adds ``episode_cells``, the
+    cell of each episode that ended in the batch (:func:`gapl.envs.grid.finished_episode_cells`), to the
+    row, and ``grid_episodes_cell<i>`` (episodes of cell ``i`` in the batch) to the logged metrics."""
     shaped = _summary_of(batch, "episode_reward")
     raw = _summary_of(batch, ("gapl", "episode_env_reward"))
     crashed = batch["next", "crashed"][batch["next", "done"].squeeze(-1)]
@@ -329,7 +333,15 @@ def log_batch(batch, batch_idx: int, frames: int, losses_ppo: list[float], losse
            "episode_return_env": (raw if raw is not None else shaped).mean().item() if shaped is not None else None,
            "episodes": int(batch["next", "done"].sum()), "crashes": int(crashed.sum()),
            "frames_per_s": frames_per_s}
-    logger.log({**row, **_batch_metrics(row, evaluator)}, step=frames)
+    cell_counts = {}
+    if ("next", "grid_cell") in batch.keys(True):
+        from gapl.envs.grid import finished_episode_cells
+
+        row["episode_cells"] = finished_episode_cells(batch)
+        for cell in row["episode_cells"]:
+            name = f"grid_episodes_cell{cell['grid_cell']}"
+            cell_counts[name] = cell_counts.get(name, 0) + 1
+    logger.log({**row, **cell_counts, **_batch_metrics(row, evaluator)}, step=frames)
     return row
 
 

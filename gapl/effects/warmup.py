@@ -114,7 +114,7 @@ class WarmupConfig:
     gamma: float = 0.95  # reward discount inside a rollout
     speed_jitter: float = 0.1  # other vehicles' desired-speed perturbation (relative)
     vehicles_count: int = 10  # N, observed vehicles (ego included)
-    env: dict[str, Any] = field(default_factory=dict)  # further scenario knobs (lanes_count, ...)
+    env: dict[str, Any] = field(default_factory=dict)  # further scenario knobs (lanes_count, ...); "grid": {knob: [values]}
     workers: int = 2  # worker processes (1 = run in this process)
     seed: int = 0
     out: str = "artifacts/warmup/highway"
@@ -138,9 +138,12 @@ class WarmupConfig:
             raise ConfigError(f"out={self.out!r} must be a non-empty path")
         if not isinstance(self.env, dict):
             raise ConfigError(f"env={self.env!r} must be a mapping of scenario knobs {list(_ENV_KNOBS)}")
-        check_keys("env", self.env, _ENV_KNOBS)
+        check_keys("env", self.env, _ENV_KNOBS + ("grid",))
         self.rollout_config()  # validates horizon, num_rollouts, gamma, speed_jitter
         self.env_kwargs()  # validates the scenario knobs
+        grid = self.env_grid()
+        if grid is not None:  # plain lists: identity() and meta.json store it
+            self.env = {**self.env, "grid": grid.to_mapping()}
 
     @property
     def states(self) -> int:
@@ -152,9 +155,31 @@ class WarmupConfig:
     def env_kwargs(self) -> dict[str, Any]:
         from gapl.envs import scenario_config
 
-        kwargs = dict(vehicles_count=self.vehicles_count, **self.env)
+        kwargs = dict(vehicles_count=self.vehicles_count, **{k: v for k, v in self.env.items() if k != "grid"})
         scenario_config(self.scenario, **kwargs)  # raises on a bad knob
         return kwargs
+
+    def env_grid(self):
+        """``env["grid"]`` as a validated :class:`gapl.envs.grid.EnvGrid` (``ConfigError`` naming
+        ``env.grid.<knob>``), or ``None``. Each warm-up episode then runs in the cell drawn from its
+        reset seed (:func:`gapl.envs.grid.seeded_cell_index`), so a smaller dataset stays a prefix of a
+        larger one."""
+        if self.env.get("grid") is None:
+            return None
+        from gapl.envs.grid import EnvGrid
+
+        knobs = self.env_kwargs()
+        return EnvGrid.from_mapping(self.env["grid"], self.scenario, vehicles_count=knobs.pop("vehicles_count"),
+                                    knobs=knobs, field="env.grid")
+
+    def episode_cell(self, episode: int) -> int | None:
+        """The grid cell index of warm-up episode ``episode`` (``None`` without a grid)."""
+        grid = self.env_grid()
+        if grid is None:
+            return None
+        from gapl.envs.grid import seeded_cell_index
+
+        return seeded_cell_index(grid, _episode_seeds(self.seed, episode)[0])
 
     def identity(self) -> dict[str, Any]:
         """The settings that determine the data (not samples/workers/out)."""
@@ -182,9 +207,10 @@ def run_episode(cfg: WarmupConfig, episode: int) -> tuple[int, int]:
     """Generate episode ``episode`` and write its chunk. Returns ``(episode, states)``."""
     from gapl.envs import make_gym_env
 
-    key = json.dumps([cfg.scenario, cfg.env_kwargs()], sort_keys=True)
-    if key not in _ENV_CACHE:
-        _ENV_CACHE[key] = make_gym_env(cfg.scenario, **cfg.env_kwargs())
+    grid = cfg.env.get("grid")
+    key = json.dumps([cfg.scenario, cfg.env_kwargs(), grid], sort_keys=True)
+    if key not in _ENV_CACHE:  # with a grid: the cell follows from each episode's reset seed
+        _ENV_CACHE[key] = make_gym_env(cfg.scenario, grid=grid, **cfg.env_kwargs())
     env = _ENV_CACHE[key]
     reset_seed, action_rng, rollout_ss = _episode_seeds(cfg.seed, episode)
     obs, _ = env.reset(seed=reset_seed)
@@ -508,6 +534,7 @@ def _assemble(cfg: WarmupConfig, done: dict[int, int], elapsed: float, resumed_f
             "states": need,
             "samples": need * N_ACTIONS,
             "episodes": e,
+            **({"episode_cells": [cfg.episode_cell(i) for i in range(e)]} if cfg.env.get("grid") else {}),
             "seconds_this_run": round(elapsed, 2),
             "states_resumed_from_chunks": resumed_from,
             "versions": package_versions(),

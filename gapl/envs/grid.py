@@ -219,6 +219,17 @@ class EnvGrid:
         return {k: list(v) for k, v in self.axes}
 
 
+def cell_generator(seed: int) -> np.random.Generator:
+    """The generator of a :class:`GridEnvWrapper`'s cell draws after ``reset(seed=seed)`` (a stream apart
+    from highway-env's own RNG)."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), _GRID_SEED_TAG]))
+
+
+def seeded_cell_index(grid: EnvGrid, seed: int) -> int:
+    """The index in ``grid.cells()`` of the cell a :class:`GridEnvWrapper` draws at ``reset(seed=seed)``."""
+    return int(cell_generator(seed).integers(len(grid.cells())))
+
+
 class GridEnvWrapper(GAPLInfoWrapper):
     """:class:`~gapl.envs.GAPLInfoWrapper` that draws an :class:`EnvGrid` cell at every reset.
 
@@ -244,7 +255,7 @@ class GridEnvWrapper(GAPLInfoWrapper):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
-            self.rng = np.random.default_rng(np.random.SeedSequence([int(seed), _GRID_SEED_TAG]))
+            self.rng = cell_generator(seed)
         self.cell_index = int(self.rng.integers(len(self._cells)))
         self.env.unwrapped.configure(dict(self._cells[self.cell_index]))
         return super().reset(seed=seed, options=options)
