@@ -95,7 +95,7 @@ def check_keys(field: str, given: Mapping[str, Any], allowed: Iterable[str]) -> 
         raise ConfigError(f"{field}: unknown key(s) {unknown}; allowed keys: {allowed}")
 
 
-RECIPE_SCHEMAS = {"gapl_ppo_schema": "gapl.decision.config"}
+RECIPE_SCHEMAS = {"gapl_ppo_schema": "gapl.decision.config", "evaluate_schema": "gapl.evaluation.evaluate"}
 """Hydra ``ConfigStore`` schemas of the recipes' configs -> the module that registers it on import."""
 
 

@@ -1,6 +1,7 @@
 """Evaluate any planner: ``python recipes/evaluate.py planner=saycan scenario=merge episodes=10 seeds=[0,1,2]``.
 
-Config: ``recipes/config/evaluate.yaml``; planners: :mod:`gapl.evaluation.planners` (``docs/baselines.md``);
+Config: :class:`EvaluateConfig` (every field, its default and its allowed values; registered in Hydra as
+:data:`SCHEMA_NAME`, composed by ``recipes/config/evaluate.yaml``); planners: :mod:`gapl.evaluation.planners` (``docs/baselines.md``);
 metrics: :mod:`gapl.evaluation.metrics` (``docs/metrics.md``).
 
 Every (seed, episode) pair has a fixed env seed and planner seed, so a run is reproducible whatever
@@ -29,18 +30,139 @@ action spaces are the same (:func:`gapl.envs.grid.check_env_match`), checked bef
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import re
 import time
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-TOP_KEYS = ("planner", "scenario", "episodes", "seeds", "workers", "max_steps", "checkpoint", "grounder", "env",
-            "planner_options", "llm", "out", "progress", "shaped_from", "video", "video_episodes", "video_fps",
-            "env_shift")
-"""The keys of :func:`run`'s config (``recipes/config/evaluate.yaml``)."""
+from gapl.config import ConfigError, check_config, check_int, from_mapping, option, to_mapping
+from gapl.decision.config import EnvConfig
+from gapl.envs import SCENARIOS
+from gapl.evaluation.planners import PLANNERS, PlannerOptions
+from gapl.llm.evaluator import LLMConfig
+
+SCHEMA_NAME = "evaluate_schema"
+"""Hydra ``ConfigStore`` name of :class:`EvaluateConfig`'s defaults (``defaults: [evaluate_schema, _self_]`` in
+``recipes/config/evaluate.yaml``)."""
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """:func:`run`'s config (``recipes/evaluate.py``): which planner, on which episodes, with what.
+
+    Sections reuse the configs of their parts: ``env:`` is :class:`gapl.decision.config.EnvConfig`,
+    ``planner_options:`` :class:`gapl.evaluation.planners.PlannerOptions` and ``llm:``
+    :class:`gapl.llm.evaluator.LLMConfig`. ``${...}`` in ``grounder`` and ``out`` are replaced by the
+    config's values (:meth:`resolved`)."""
+
+    planner: str = option("idm_mobil", "the planner (docs/baselines.md)", choices=PLANNERS)
+    scenario: str = option("highway", "the scenario", choices=SCENARIOS)
+    episodes: int = option(4, "episodes per seed", min=1, max=100_000)
+    seeds: list = option(default_factory=lambda: [0], doc="fixed evaluation seeds (a non-empty list of distinct "
+                         "integers >= 0); each (seed, episode) has its own env seed")
+    workers: int = option(2, "processes; each builds its own env and planner", min=1, max=64)
+    max_steps: int | None = option(None, "cap on decision steps per episode (null: the env's own end)", min=1)
+    checkpoint: str | None = option(None, "ppo / gapl: a recipes/gapl_ppo.py checkpoint.pt; '{seed}' is replaced "
+                                    "by each seed")
+    grounder: str | None = option("artifacts/grounder/${scenario}-n${env.vehicles_count}/grounder.pt",
+                                  "the grounder of saycan, rollout, world_model and greedy")
+    shaped_from: str | None = option(None, "a GAPL run's checkpoint.pt ('{seed}' replaced): each episode's "
+                                     "shaped_return under that run's shaped reward (gapl.evaluation.shaped_return; "
+                                     "docs/metrics.md); null: not scored")
+    env_shift: bool = option(False, "true: a checkpoint (ppo, gapl, shaped_from) may be evaluated on other env.knobs "
+                             "than it was trained with when the observation and action spaces are the same "
+                             "(gapl.envs.grid.check_env_match); false: they must match")
+    env: EnvConfig = field(default_factory=EnvConfig)
+    planner_options: PlannerOptions = field(default_factory=PlannerOptions)
+    llm: LLMConfig = field(default_factory=LLMConfig)
+    out: str = option("runs/evaluate/${scenario}-${planner}", "the output directory (episodes.jsonl, summary.json)")
+    video: bool = option(False, "MP4 + GIF per selected episode in <out>/videos, effects panel beside the road "
+                         "(gapl.video)")
+    video_episodes: int = option(1, "video=true: episodes 0..video_episodes-1 of each seed get one", min=1)
+    video_fps: int = option(4, "frames (decisions) per second of the videos", min=1, max=60)
+    progress: bool = option(True, "progress bar")
+
+    @classmethod
+    def from_dict(cls, raw: Mapping[str, Any] | EvaluateConfig) -> EvaluateConfig:
+        """The checked config of a plain nested dict (Hydra's; missing keys: the defaults) or of an
+        ``EvaluateConfig``; ``${...}`` in ``grounder`` and ``out`` resolved."""
+        cfg = raw if isinstance(raw, cls) else from_mapping(cls, raw)
+        return check_config(cfg.resolved())
+
+    def to_dict(self) -> dict[str, Any]:
+        """The plain nested dict (what ``summary.json`` stores as its ``config``)."""
+        return to_mapping(self)
+
+    def resolved(self) -> EvaluateConfig:
+        """The config with ``${key}`` / ``${section.key}`` in ``grounder`` and ``out`` replaced by the values."""
+        return dataclasses.replace(self, grounder=interpolate(self, self.grounder), out=interpolate(self, self.out))
+
+    def check(self) -> None:
+        """Rules about several fields (each value alone is checked by its field's metadata)."""
+        check_seeds(self.seeds)
+        check_llm_budget(self)
+        if getattr(self.env, "grid", None) is not None:
+            raise ConfigError(f"env.grid={self.env.grid!r}: an evaluation plays env.knobs; allowed: env.grid=null "
+                              "(a grid of cells: one evaluation per cell with env.knobs, "
+                              "gapl.experiments.env_sensitivity)")
+
+    def checkpoint_for(self, seed: int, key: str = "checkpoint") -> str | None:
+        """``checkpoint`` or ``shaped_from`` (``key``) with ``{seed}`` replaced by ``seed``."""
+        ckpt = getattr(self, key)
+        return ckpt.replace("{seed}", str(seed)) if isinstance(ckpt, str) else ckpt
+
+    @property
+    def env_dict(self) -> dict[str, Any]:
+        """The ``env`` section as a plain dict (``{"vehicles_count", "knobs"}``)."""
+        return {"vehicles_count": self.env.vehicles_count, "knobs": dict(self.env.knobs)}
+
+
+def interpolate(cfg: Any, text: Any) -> Any:
+    """``text`` with each ``${key}`` / ``${section.key}`` replaced by that field of the typed config ``cfg``
+    (as Hydra's interpolation does); not a string: unchanged."""
+    def value(m: re.Match) -> str:
+        obj = cfg
+        try:
+            for part in m.group(1).split("."):
+                obj = getattr(obj, part)
+        except AttributeError:
+            raise ConfigError(f"{text!r}: no config field {m.group(1)!r} to interpolate") from None
+        return str(obj)
+
+    return re.sub(r"\$\{([\w.]+)\}", value, text) if isinstance(text, str) else text
+
+
+def check_seeds(seeds: Any, field_name: str = "seeds") -> None:
+    """``seeds``: a non-empty list of distinct integers >= 0."""
+    if not isinstance(seeds, (list, tuple)) or not seeds:
+        raise ConfigError(f"{field_name}={seeds!r} must be a non-empty list of integers, e.g. {field_name}=[0,1,2]")
+    for s in seeds:
+        check_int(f"{field_name}[]", s, min_value=0)
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"{field_name}={seeds!r} has duplicates")
+
+
+def check_llm_budget(cfg: EvaluateConfig) -> None:
+    """LLM budget caps need ``workers=1`` (each worker process would have a budget of its own)."""
+    if (cfg.llm.max_calls is not None or cfg.llm.max_cost_usd is not None) and cfg.workers > 1:
+        raise ConfigError(f"llm.max_calls / llm.max_cost_usd need workers=1 (each of workers={cfg.workers} "
+                          "processes would have a budget of its own)")
+
+
+def register_schema() -> None:
+    """Register :data:`SCHEMA_NAME` (the defaults of :class:`EvaluateConfig`) in Hydra's ``ConfigStore``."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name=SCHEMA_NAME, node=EvaluateConfig().to_dict())
+
+
+register_schema()
 
 
 def episode_seeds(seed: int, episode: int) -> tuple[int, int]:
@@ -51,72 +173,41 @@ def episode_seeds(seed: int, episode: int) -> tuple[int, int]:
     return int(env_seed), int(planner_seed)
 
 
-def checkpoint_for(cfg: dict, seed: int, key: str = "checkpoint") -> str | None:
-    """``cfg[key]`` (``checkpoint`` or ``shaped_from``) with ``{seed}`` replaced by ``seed``."""
-    ckpt = cfg.get(key)
-    return ckpt.replace("{seed}", str(seed)) if isinstance(ckpt, str) else ckpt
-
-
-def validate(cfg: dict) -> None:
-    """Checks :func:`run`'s config before any work (:class:`~gapl.config.ConfigError` naming the field and the
-    allowed values; ``FileNotFoundError`` for a missing checkpoint or grounder; a damaged checkpoint fails here)."""
-    from gapl.config import ConfigError, check_choice, check_int, check_keys
-    from gapl.envs import SCENARIOS, scenario_config
+def validate(cfg: EvaluateConfig | Mapping[str, Any]) -> EvaluateConfig:
+    """The checked config of :func:`run` (:meth:`EvaluateConfig.from_dict`), before any work
+    (:class:`~gapl.config.ConfigError` naming the field and the allowed values; ``FileNotFoundError`` for a
+    missing checkpoint or grounder; a damaged checkpoint fails here)."""
+    from gapl.envs import scenario_config
     from gapl.envs.grid import check_env_match
-    from gapl.llm.evaluator import LLMConfig
-    from gapl.evaluation.planners import NEEDS_CHECKPOINT, NEEDS_GROUNDER, PLANNERS, PlannerOptions
-    from gapl.runs import EVAL_FIX, load_run_checkpoint
+    from gapl.evaluation.planners import NEEDS_CHECKPOINT, NEEDS_GROUNDER
+    from gapl.runs import EVAL_FIX, RunCheckpoint
 
-    check_keys("config", cfg, TOP_KEYS)
-    check_choice("planner", cfg["planner"], PLANNERS)
-    check_choice("scenario", cfg["scenario"], SCENARIOS)
-    check_int("episodes", cfg["episodes"], min_value=1, max_value=100_000)
-    seeds = cfg["seeds"]
-    if not isinstance(seeds, list) or not seeds:
-        raise ConfigError(f"seeds={seeds!r} must be a non-empty list of integers, e.g. seeds=[0,1,2]")
-    for s in seeds:
-        check_int("seeds[]", s, min_value=0)
-    if len(set(seeds)) != len(seeds):
-        raise ConfigError(f"seeds={seeds!r} has duplicates")
-    check_int("workers", cfg["workers"], min_value=1, max_value=64)
-    if cfg["max_steps"] is not None:
-        check_int("max_steps", cfg["max_steps"], min_value=1)
-    check_choice("progress", cfg["progress"], (True, False))
-    check_choice("video", cfg.get("video", False), (True, False))
-    check_choice("env_shift", cfg.get("env_shift", False), (True, False))
-    check_int("video_episodes", cfg.get("video_episodes", 1), min_value=1)
-    check_int("video_fps", cfg.get("video_fps", 4), min_value=1, max_value=60)
-    check_keys("env", cfg["env"], ("vehicles_count", "knobs"))
-    scenario_config(cfg["scenario"], vehicles_count=cfg["env"]["vehicles_count"], **dict(cfg["env"]["knobs"]))
-    PlannerOptions(**cfg["planner_options"])
-    llm = LLMConfig(**cfg["llm"])
-    if (llm.max_calls is not None or llm.max_cost_usd is not None) and cfg["workers"] > 1:
-        raise ConfigError(f"llm.max_calls / llm.max_cost_usd need workers=1 (each of workers={cfg['workers']} "
-                          "processes would have a budget of its own)")
-    if cfg.get("shaped_from") is not None:
-        for s in seeds:
-            path = checkpoint_for(cfg, s, "shaped_from")
-            if not isinstance(path, str) or not os.path.isfile(path):
+    cfg = EvaluateConfig.from_dict(cfg)
+    scenario_config(cfg.scenario, vehicles_count=cfg.env.vehicles_count, **dict(cfg.env.knobs))
+    if cfg.shaped_from is not None:
+        for s in cfg.seeds:
+            path = cfg.checkpoint_for(s, "shaped_from")
+            if not os.path.isfile(path):
                 raise FileNotFoundError(f"shaped_from={path!r} (seed {s}) does not exist; it must be a "
                                         "recipes/gapl_ppo.py checkpoint.pt of a preset with a shaped reward")
-            state = load_run_checkpoint(path, fix=EVAL_FIX)  # a damaged file fails here, before any episode
-            if cfg.get("env_shift", False) and state["config"].get("scenario") == cfg["scenario"]:
-                check_env_match(cfg["scenario"], state["config"]["env"], cfg["env"], what=f"shaped_from={path!r}",
-                                env_shift=True)
-    if cfg["planner"] in NEEDS_CHECKPOINT:
-        if not cfg["checkpoint"]:
-            raise ConfigError(f"planner={cfg['planner']!r} needs checkpoint=<recipes/gapl_ppo.py checkpoint.pt>")
-        for s in seeds:
-            if not os.path.isfile(checkpoint_for(cfg, s)):
-                raise FileNotFoundError(f"checkpoint={checkpoint_for(cfg, s)!r} (seed {s}) does not exist")
-            state = load_run_checkpoint(checkpoint_for(cfg, s), fix=EVAL_FIX)
-            if state["config"].get("scenario") == cfg["scenario"] and "env" in state["config"]:
-                check_env_match(cfg["scenario"], state["config"]["env"], cfg["env"],
-                                what=f"checkpoint {checkpoint_for(cfg, s)!r}", env_shift=cfg.get("env_shift", False))
-    if cfg["planner"] in NEEDS_GROUNDER and not (cfg["grounder"] and os.path.isfile(cfg["grounder"])):
-        raise FileNotFoundError(f"planner={cfg['planner']!r} needs grounder=<grounder.pt>; {cfg['grounder']!r} "
+            stored = RunCheckpoint.load(path, fix=EVAL_FIX).raw_config  # a damaged file fails here, before any episode
+            if cfg.env_shift and stored.get("scenario") == cfg.scenario:
+                check_env_match(cfg.scenario, stored["env"], cfg.env_dict, what=f"shaped_from={path!r}", env_shift=True)
+    if cfg.planner in NEEDS_CHECKPOINT:
+        if not cfg.checkpoint:
+            raise ConfigError(f"planner={cfg.planner!r} needs checkpoint=<recipes/gapl_ppo.py checkpoint.pt>")
+        for s in cfg.seeds:
+            path = cfg.checkpoint_for(s)
+            if not os.path.isfile(path):
+                raise FileNotFoundError(f"checkpoint={path!r} (seed {s}) does not exist")
+            stored = RunCheckpoint.load(path, fix=EVAL_FIX).raw_config
+            if stored.get("scenario") == cfg.scenario and "env" in stored:
+                check_env_match(cfg.scenario, stored["env"], cfg.env_dict, what=f"checkpoint {path!r}",
+                                env_shift=cfg.env_shift)
+    if cfg.planner in NEEDS_GROUNDER and not (cfg.grounder and os.path.isfile(cfg.grounder)):
+        raise FileNotFoundError(f"planner={cfg.planner!r} needs grounder=<grounder.pt>; {cfg.grounder!r} "
                                 "does not exist (recipes/gapl_ppo.py or recipes/train_grounder.py make one)")
-
+    return cfg
 
 # ------------------------------------------------------------------------------------ worker side
 
@@ -144,22 +235,20 @@ def _clear_worker_cache() -> None:
     _WORKER.clear()
 
 
-def build(cfg: dict, seed: int):
+def build(cfg: EvaluateConfig, seed: int):
     """The env and planner of one seed (cached per process: one per checkpoint)."""
     from gapl.envs import make_gym_env
-    from gapl.llm.evaluator import LLMConfig
-    from gapl.evaluation.planners import PlannerOptions, make_planner
+    from gapl.evaluation.planners import make_planner
 
-    ckpt = checkpoint_for(cfg, seed)
+    ckpt = cfg.checkpoint_for(seed)
     key = ckpt or ""
     if key not in _WORKER:
-        e = cfg["env"]
-        env = make_gym_env(cfg["scenario"], vehicles_count=e["vehicles_count"], **dict(e["knobs"]))
-        planner = make_planner(cfg["planner"], scenario=cfg["scenario"], vehicles_count=e["vehicles_count"],
-                               env_knobs=dict(e["knobs"]), options=PlannerOptions(**cfg["planner_options"]),
-                               llm_config=LLMConfig(**cfg["llm"]), grounder=cfg["grounder"], checkpoint=ckpt,
-                               env_shift=cfg.get("env_shift", False))
-        if cfg.get("video", False):
+        e = cfg.env
+        env = make_gym_env(cfg.scenario, vehicles_count=e.vehicles_count, **dict(e.knobs))
+        planner = make_planner(cfg.planner, scenario=cfg.scenario, vehicles_count=e.vehicles_count,
+                               env_knobs=dict(e.knobs), options=cfg.planner_options, llm_config=cfg.llm,
+                               grounder=cfg.grounder, checkpoint=ckpt, env_shift=cfg.env_shift)
+        if cfg.video:
             from gapl.video import enable_rendering
 
             enable_rendering(env)  # rgb_array, offscreen: rendered only for the episodes that get a video
@@ -167,20 +256,18 @@ def build(cfg: dict, seed: int):
     return _WORKER[key]
 
 
-def scorer_for(cfg: dict, seed: int):
+def scorer_for(cfg: EvaluateConfig, seed: int):
     """The :class:`gapl.evaluation.shaped_return.ShapedReturnScorer` of ``shaped_from`` for ``seed`` (one per process), or None."""
     from gapl.evaluation.shaped_return import ShapedReturnScorer
 
-    path = checkpoint_for(cfg, seed, "shaped_from")
+    path = cfg.checkpoint_for(seed, "shaped_from")
     if path is None:
         return None
     key = ("shaped", path)
     if key not in _WORKER:
-        scorer = ShapedReturnScorer(path, env=cfg["env"] if cfg.get("env_shift", False) else None)
-        if scorer.scenario != cfg["scenario"]:
-            from gapl.config import ConfigError
-
-            raise ConfigError(f"shaped_from={path!r} was trained on scenario={scorer.scenario!r}, not {cfg['scenario']!r}")
+        scorer = ShapedReturnScorer(path, env=cfg.env_dict if cfg.env_shift else None)
+        if scorer.scenario != cfg.scenario:
+            raise ConfigError(f"shaped_from={path!r} was trained on scenario={scorer.scenario!r}, not {cfg.scenario!r}")
         _WORKER[key] = scorer
     return _WORKER[key]
 
@@ -270,10 +357,9 @@ def evaluate_planner(planner, scenario: str, episodes: Iterable[tuple[int, int]]
             env.close()
 
 
-def run_episode(cfg: dict, env, planner, seed: int, episode: int):
+def run_episode(cfg: EvaluateConfig, env, planner, seed: int, episode: int):
     """:func:`play_episode` with :func:`run`'s config: its ``max_steps``, videos and ``shaped_from`` scorer."""
-    record = play_episode(env, planner, cfg["scenario"], seed, episode, max_steps=cfg["max_steps"],
-                          name=cfg["planner"], make_recorder=lambda: video_recorder(cfg, env, planner, seed, episode))
+    record = play_episode(env, planner, cfg.scenario, seed, episode, max_steps=cfg.max_steps, name=cfg.planner, make_recorder=lambda: video_recorder(cfg, env, planner, seed, episode))
     _score(record, scorer_for(cfg, seed))
     return record
 
@@ -287,24 +373,22 @@ def _llm_spent(planner) -> dict[str, float]:
             "llm_latency_s": c.latency_s}
 
 
-def video_recorder(cfg: dict, env, planner, seed: int, episode: int):
+def video_recorder(cfg: EvaluateConfig, env, planner, seed: int, episode: int):
     """A :class:`gapl.video.EpisodeRecorder` writing ``<out>/videos/s<seed>-e<episode>.mp4`` (and .gif)
     when ``video=true`` and ``episode < video_episodes``, else None."""
-    if not cfg.get("video", False) or episode >= cfg.get("video_episodes", 1):
+    if not cfg.video or episode >= cfg.video_episodes:
         return None
-    from gapl.llm.evaluator import LLMConfig
     from gapl.video import EpisodeRecorder, probe_for
 
-    key = ("probe", checkpoint_for(cfg, seed) or "")
+    key = ("probe", cfg.checkpoint_for(seed) or "")
     if key not in _WORKER:  # effects for the panel of a trained policy (the others expose their own)
-        e = cfg["env"]
-        _WORKER[key] = probe_for(planner, cfg["scenario"], llm_config=LLMConfig(**cfg["llm"]),
-                                 vehicles_count=e["vehicles_count"], env_knobs=dict(e["knobs"]))
-    return EpisodeRecorder(env, planner, Path(cfg["out"]) / "videos" / f"s{seed}-e{episode}", probe=_WORKER[key],
-                           fps=cfg.get("video_fps", 4))
+        _WORKER[key] = probe_for(planner, cfg.scenario, llm_config=cfg.llm, vehicles_count=cfg.env.vehicles_count,
+                                 env_knobs=dict(cfg.env.knobs))
+    return EpisodeRecorder(env, planner, Path(cfg.out) / "videos" / f"s{seed}-e{episode}", probe=_WORKER[key],
+                           fps=cfg.video_fps)
 
 
-def train_env(cfg: dict) -> dict | None:
+def train_env(cfg: EvaluateConfig) -> dict | None:
     """The env section (``{"vehicles_count", "knobs"}``, plus ``grid`` for a grid run) that :func:`run`'s
     planner was trained with: a checkpoint's run (``ppo``, ``gapl``; ``{"by_seed": {seed: section}}``
     when the seeds' checkpoints differ), a grounder's warm-up data (``saycan``, ``rollout``,
@@ -312,17 +396,17 @@ def train_env(cfg: dict) -> dict | None:
     was not trained (``idm_mobil``, ``random``, ``reflexion``)."""
     from gapl.envs.grid import env_section
     from gapl.evaluation.planners import NEEDS_CHECKPOINT, NEEDS_GROUNDER
-    from gapl.runs import EVAL_FIX, load_run_checkpoint
+    from gapl.runs import EVAL_FIX, RunCheckpoint
 
-    if cfg["planner"] in NEEDS_CHECKPOINT:
-        by_seed = {str(s): env_section(load_run_checkpoint(checkpoint_for(cfg, s), fix=EVAL_FIX)["config"]["env"])
-                   for s in cfg["seeds"]}
+    if cfg.planner in NEEDS_CHECKPOINT:
+        by_seed = {str(s): env_section(RunCheckpoint.load(cfg.checkpoint_for(s), fix=EVAL_FIX).raw_config["env"])
+                   for s in cfg.seeds}
         sections = list(by_seed.values())
         return sections[0] if all(x == sections[0] for x in sections) else {"by_seed": by_seed}
-    if cfg["planner"] in NEEDS_GROUNDER:
+    if cfg.planner in NEEDS_GROUNDER:
         from gapl.grounder.train import load_grounder
 
-        ident = load_grounder(cfg["grounder"])[1].get("data_identity") or {}
+        ident = load_grounder(cfg.grounder)[1].get("data_identity") or {}
         if "vehicles_count" not in ident:
             return None
         return {**env_section({"vehicles_count": ident["vehicles_count"], "knobs": ident.get("env") or {}}),
@@ -330,7 +414,7 @@ def train_env(cfg: dict) -> dict | None:
     return None
 
 
-def run_unit(cfg: dict, seed: int, episodes: list[int]) -> list[dict]:
+def run_unit(cfg: EvaluateConfig, seed: int, episodes: list[int]) -> list[dict]:
     """Episodes of one seed, in order, in this process (JSON records; one task of :func:`run`'s worker pool)."""
     env, planner = build(cfg, seed)
     return [run_episode(cfg, env, planner, seed, ep).to_json() for ep in episodes]
@@ -391,10 +475,11 @@ def _write_episodes(path: Path, records: list[dict]) -> None:
     atomic_write_bytes(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows).encode())
 
 
-def run(cfg: dict) -> dict:
-    """Evaluates ``cfg["planner"]`` on ``cfg["episodes"]`` episodes of each of ``cfg["seeds"]`` and returns the summary.
+def run(cfg: EvaluateConfig | Mapping[str, Any]) -> dict:
+    """Evaluates ``cfg.planner`` on ``cfg.episodes`` episodes of each of ``cfg.seeds`` and returns the summary.
 
-    ``cfg`` has the keys :data:`TOP_KEYS` (``recipes/config/evaluate.yaml``); it is checked first
+    ``cfg``: an :class:`EvaluateConfig` or the plain nested dict Hydra composes from
+    ``recipes/config/evaluate.yaml`` (missing keys: the defaults); it is checked first
     (:func:`validate`), then a planner that may ask an LLM checks its provider with one request. Writes
     ``<out>/episodes.jsonl`` (as results arrive) and ``<out>/summary.json`` (module docstring)."""
     from tqdm.auto import tqdm
@@ -404,21 +489,21 @@ def run(cfg: dict) -> dict:
     from gapl.evaluation.planners import PLANNER_CATEGORIES, PLANNER_CLASSES, PLANNERS
     from gapl.io import atomic_write_json, package_versions
 
-    validate(cfg)
-    if PLANNER_CATEGORIES[cfg["planner"]] != "classical":  # may ask the LLM: a hosted one gets one request first
-        from gapl.llm.evaluator import LLMConfig, check_provider
+    cfg = validate(cfg)
+    if PLANNER_CATEGORIES[cfg.planner] != "classical":  # may ask the LLM: a hosted one gets one request first
+        from gapl.llm.evaluator import check_provider
 
-        check_provider(LLMConfig(**cfg["llm"]), cache=False)
-    out = Path(cfg["out"])
+        check_provider(cfg.llm, cache=False)
+    out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    memory = PLANNER_CLASSES[cfg["planner"]].episodic_memory
-    episodes = list(range(cfg["episodes"]))
-    units = [(s, episodes) for s in cfg["seeds"]] if memory else [(s, [e]) for s in cfg["seeds"] for e in episodes]
-    workers = min(cfg["workers"], len(units))
+    memory = PLANNER_CLASSES[cfg.planner].episodic_memory
+    episodes = list(range(cfg.episodes))
+    units = [(s, episodes) for s in cfg.seeds] if memory else [(s, [e]) for s in cfg.seeds for e in episodes]
+    workers = min(cfg.workers, len(units))
     records: list[dict] = []
     t0 = time.time()
-    bar = tqdm(total=len(cfg["seeds"]) * cfg["episodes"], unit="episode", desc=f"{cfg['planner']} {cfg['scenario']}",
-               disable=not cfg["progress"], dynamic_ncols=True)
+    bar = tqdm(total=len(cfg.seeds) * cfg.episodes, unit="episode", desc=f"{cfg.planner} {cfg.scenario}",
+               disable=not cfg.progress, dynamic_ncols=True)
     if workers == 1:
         _init_worker()
         _clear_worker_cache()
@@ -426,7 +511,7 @@ def run(cfg: dict) -> dict:
             records += run_unit(cfg, seed, eps)
             _write_episodes(out / "episodes.jsonl", records)
             bar.update(len(eps))
-        provenance = build(cfg, cfg["seeds"][0])[1].describe()
+        provenance = build(cfg, cfg.seeds[0])[1].describe()
     else:
         import concurrent.futures as cf
         import multiprocessing as mp
@@ -442,8 +527,8 @@ def run(cfg: dict) -> dict:
     summary = summarize(records)
     summary["provenance"] = provenance
     summary["train_env"] = train_env(cfg)
-    summary["eval_env"] = env_section(cfg["env"])
-    summary["env_shift"] = bool(cfg.get("env_shift", False))
+    summary["eval_env"] = env_section(cfg.env_dict)
+    summary["env_shift"] = cfg.env_shift
     steps = sum(r["steps"] for r in records) or 1
     spent = {k: sum(r["extra"].get(k, 0) for r in records) for k in ("llm_tokens", "llm_cost_usd", "llm_latency_s")}
     summary["llm"] = {"calls": round(sum(r["llm_calls_per_step"] * r["steps"] for r in records)), **spent,
@@ -453,10 +538,10 @@ def run(cfg: dict) -> dict:
                          if "video" in r["extra"]]
     summary["wall_s"] = round(time.time() - t0, 1)
     summary["workers"] = workers
-    atomic_write_json(out / "summary.json", {**summary, "config": cfg, "versions": package_versions(),
+    atomic_write_json(out / "summary.json", {**summary, "config": cfg.to_dict(), "versions": package_versions(),
                                              "planners_available": list(PLANNERS)})
     return summary
 
 
-def _describe(cfg: dict) -> dict:
-    return build(cfg, cfg["seeds"][0])[1].describe()
+def _describe(cfg: EvaluateConfig) -> dict:
+    return build(cfg, cfg.seeds[0])[1].describe()

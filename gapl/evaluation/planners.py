@@ -316,12 +316,12 @@ def load_policy_checkpoint(path: str | os.PathLike) -> tuple[Any, dict[str, Any]
 
     from gapl.envs import FEATURES
     from gapl.decision.policy import make_actor_critic
-    from gapl.runs import EVAL_FIX, load_run_checkpoint
+    from gapl.runs import EVAL_FIX, RunCheckpoint
 
     path = str(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"policy checkpoint {path!r} does not exist (train one with recipes/gapl_ppo.py)")
-    state = load_run_checkpoint(path, fix=EVAL_FIX)  # a damaged file: DamagedFileError naming it
+    state = RunCheckpoint.load(path, fix=EVAL_FIX).state  # a damaged file: DamagedFileError naming it
     if not isinstance(state, dict) or "config" not in state or not ({"actor", "loss"} & set(state)):
         raise ConfigError(f"{path!r} is not a recipes/gapl_ppo.py checkpoint (needs 'config' and 'loss' or 'actor')")
     cfg = state["config"]
@@ -368,14 +368,14 @@ class PolicyPlanner(Planner):
         if cfg["scenario"] != scenario:
             raise ConfigError(f"checkpoint {self.checkpoint!r} was trained on scenario={cfg['scenario']!r}, "
                               f"not {scenario!r}")
-        from gapl.envs.grid import check_env_match
+        from gapl.envs.grid import check_env_match, env_section
 
         check_env_match(scenario, cfg["env"], {"vehicles_count": vehicles_count, "knobs": env_knobs},
                         what=f"checkpoint {self.checkpoint!r}", env_shift=env_shift)
-        self.train_env = cfg["env"]
+        self.train_env = env_section(cfg["env"])
         self.seq_len = int(cfg["ppo"]["seq_len"])
         self.top_n = int(cfg["decision"].get("top_n", N_ACTIONS))
-        if cfg["_mask_actions"] and self.preset in ("gapl", "wo_sim") and self.top_n < N_ACTIONS:
+        if cfg["_mask_actions"] and _preset_uses_llm(self.preset) and self.top_n < N_ACTIONS:
             self.llm = _LLMEffects(scenario, llm_config, int(cfg["warmup"]["horizon"]), env_knobs)
         self.frames: list[np.ndarray] = []
 
@@ -400,6 +400,13 @@ class PolicyPlanner(Planner):
         return {**super().describe(), "checkpoint": self.checkpoint, "preset": self.preset,
                 "train_seed": self.run_config.get("seed"), "train_frames": self.run_config.get("_frames"),
                 "train_env": self.train_env}
+
+
+def _preset_uses_llm(preset: str | None) -> bool:
+    """Whether the run's preset asks the LLM (:attr:`gapl.decision.pipeline.Preset.uses_llm`)."""
+    from gapl.decision.pipeline import PRESETS
+
+    return preset in PRESETS and PRESETS[preset].uses_llm
 
 
 class GAPLPlanner(PolicyPlanner):
