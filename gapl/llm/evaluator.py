@@ -297,7 +297,7 @@ class LLMCounters:
     fallbacks: int = 0  # states that got the marked fallback
     prompt_tokens: int = 0
     completion_tokens: int = 0
-    latency_s: float = 0.0  # summed wall time of calls
+    latency_s: float = 0.0  # summed wall time of the litellm invocations (a batched one counted once)
     cost_usd: float = 0.0  # where litellm knows the price
     budget_fallbacks: int = 0  # states that got the marked fallback because a budget cap refused the call
 
