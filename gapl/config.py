@@ -95,7 +95,8 @@ def check_keys(field: str, given: Mapping[str, Any], allowed: Iterable[str]) -> 
         raise ConfigError(f"{field}: unknown key(s) {unknown}; allowed keys: {allowed}")
 
 
-RECIPE_SCHEMAS = {"gapl_ppo_schema": "gapl.decision.config", "evaluate_schema": "gapl.evaluation.evaluate"}
+RECIPE_SCHEMAS = {"gapl_ppo_schema": "gapl.decision.config", "evaluate_schema": "gapl.evaluation.evaluate",
+                  "shaped_return_schema": "gapl.evaluation.shaped_return", "grounder_schema": "gapl.grounder.train"}
 """Hydra ``ConfigStore`` schemas of the recipes' configs -> the module that registers it on import."""
 
 
@@ -275,6 +276,23 @@ def _build(cls: type, mapping: Mapping[str, Any], prefix: str, strict: bool) -> 
 def to_mapping(obj: Any) -> dict[str, Any]:
     """The plain nested dict of a typed config (the inverse of :func:`from_mapping`)."""
     return dataclasses.asdict(obj)
+
+
+def interpolate(obj: Any, text: Any) -> Any:
+    """``text`` with each ``${key}`` / ``${section.key}`` replaced by that field of the typed config ``obj``
+    (as Hydra's interpolation does, for configs built without Hydra); not a string: unchanged."""
+    import re
+
+    def value(m: re.Match) -> str:
+        node = obj
+        try:
+            for part in m.group(1).split("."):
+                node = getattr(node, part)
+        except AttributeError:
+            raise ConfigError(f"{text!r}: no config field {m.group(1)!r} to interpolate") from None
+        return str(node)
+
+    return re.sub(r"\$\{([\w.]+)\}", value, text) if isinstance(text, str) else text
 
 
 def describe(cls: type, prefix: str = "") -> list[tuple[str, Any, str]]:

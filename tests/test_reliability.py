@@ -532,7 +532,7 @@ def test_main_job_stops_when_the_provider_keeps_failing(tmp_path, shared_stages,
 @pytest.mark.parametrize("change,match", [
     (dict(scenario="city"), r"scenario='city' is not allowed; allowed values: \['highway', 'merge', 'roundabout', "
                             r"'intersection'\]"),
-    (dict(epochs=3), r"grounder config: unknown key\(s\) \['epochs'\]; allowed keys: \['data', "),
+    (dict(epochs=3), r"config: unknown key\(s\) \['epochs'\]; allowed keys: \['data', "),
     (dict(model={"arch": "transformer", "width": 8}), r"model: unknown key\(s\) \['width'\]; allowed keys: \['arch', "
                                                       r"'d_model', 'dropout', 'ego_relative', 'n_heads', 'n_layers'\]"),
     (dict(model={"arch": "rnn"}), r"model.arch='rnn' is not allowed; allowed values: \['transformer', 'mlp'\]"),

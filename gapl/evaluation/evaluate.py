@@ -33,7 +33,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import re
 import time
 import warnings
 from collections.abc import Callable, Iterable, Mapping
@@ -41,7 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gapl.config import ConfigError, check_config, check_int, from_mapping, option, to_mapping
+from gapl.config import ConfigError, check_config, check_int, from_mapping, interpolate, option, to_mapping
 from gapl.decision.config import EnvConfig
 from gapl.envs import SCENARIOS
 from gapl.evaluation.planners import PLANNERS, PlannerOptions
@@ -121,21 +120,6 @@ class EvaluateConfig:
     def env_dict(self) -> dict[str, Any]:
         """The ``env`` section as a plain dict (``{"vehicles_count", "knobs"}``)."""
         return {"vehicles_count": self.env.vehicles_count, "knobs": dict(self.env.knobs)}
-
-
-def interpolate(cfg: Any, text: Any) -> Any:
-    """``text`` with each ``${key}`` / ``${section.key}`` replaced by that field of the typed config ``cfg``
-    (as Hydra's interpolation does); not a string: unchanged."""
-    def value(m: re.Match) -> str:
-        obj = cfg
-        try:
-            for part in m.group(1).split("."):
-                obj = getattr(obj, part)
-        except AttributeError:
-            raise ConfigError(f"{text!r}: no config field {m.group(1)!r} to interpolate") from None
-        return str(obj)
-
-    return re.sub(r"\$\{([\w.]+)\}", value, text) if isinstance(text, str) else text
 
 
 def check_seeds(seeds: Any, field_name: str = "seeds") -> None:

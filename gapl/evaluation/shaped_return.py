@@ -17,23 +17,62 @@ defined **relative to one GAPL training run** (``recipes/gapl_ppo.py``'s ``check
 4. the shaped return is the sum of the stack's ``reward`` (= the shaped reward) over the steps.
 
 :func:`run` scores a whole ``episodes.jsonl`` (``recipes/shaped_return.py`` is its command line and
-``recipes/paper_tables.py`` calls it for Table 1's shaped-return column); ``recipes/evaluate.py
-shaped_from=<checkpoint.pt>`` scores while evaluating. Definition and caveats: ``docs/metrics.md``.
+``recipes/paper_tables.py`` calls it for Table 1's shaped-return column; its config:
+:class:`ShapedReturnConfig`); ``recipes/evaluate.py shaped_from=<checkpoint.pt>`` scores while
+evaluating. Definition and caveats: ``docs/metrics.md``.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM
+from gapl.config import ConfigError, field_doc, from_mapping, option, to_mapping
+from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM, PRESETS
 
-SHAPED_PRESETS = ("gapl", "wo_llm", "wo_sim")
-"""Training presets whose run has a shaped reward (``wo_distiller`` is plain PPO on the env reward)."""
+SHAPED_PRESETS = tuple(name for name, preset in PRESETS.items() if preset.shapes_reward)
+"""Training presets whose run has a shaped reward (:attr:`gapl.decision.pipeline.Preset.shapes_reward`;
+``wo_distiller`` is plain PPO on the env reward)."""
+
+SCHEMA_NAME = "shaped_return_schema"
+"""Hydra ``ConfigStore`` name of :class:`ShapedReturnConfig`'s defaults (``recipes/config/shaped_return.yaml``)."""
+
+REQUIRED = "???"
+"""The default of a field the command line must set (OmegaConf's mandatory value)."""
+
+
+@dataclass(frozen=True)
+class ShapedReturnConfig:
+    """:func:`run`'s config (``recipes/shaped_return.py``)."""
+
+    episodes: str = option(REQUIRED, "an episodes.jsonl written by recipes/evaluate.py (required)")
+    checkpoint: str = option(REQUIRED, "a recipes/gapl_ppo.py checkpoint.pt of a preset with a shaped reward "
+                             "(gapl, wo_llm, wo_sim; required); '{seed}' is replaced by each episode's evaluation seed")
+    out: str | None = option(None, "directory for episodes.jsonl (scored) and summary.json; null: "
+                             "<episodes dir>/shaped")
+    tolerance: float = option(0.01, "largest replayed-vs-recorded ego position difference [m]", min=0.0, max=100.0,
+                              min_inclusive=False)
+    progress: bool = option(True, "progress bar")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The plain dict (what ``summary.json`` stores as its ``config``)."""
+        return to_mapping(self)
+
+
+def register_schema() -> None:
+    """Register :data:`SCHEMA_NAME` (the defaults of :class:`ShapedReturnConfig`) in Hydra's ``ConfigStore``."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name=SCHEMA_NAME, node=ShapedReturnConfig().to_dict())
+
+
+register_schema()
 
 
 class ReplayMismatch(RuntimeError):
@@ -56,16 +95,15 @@ class ShapedReturnScorer:
                  env: dict[str, Any] | None = None):
         import torch
 
-        from gapl.config import ConfigError
         from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
         from gapl.decision.pipeline import make_gapl_env_from_config
-        from gapl.runs import EVAL_FIX, load_run_checkpoint
+        from gapl.runs import EVAL_FIX, RunCheckpoint
         from gapl.decision.utility import Distiller, RunningNorm
 
         self.checkpoint = str(checkpoint)
         if not Path(self.checkpoint).is_file():
             raise FileNotFoundError(f"shaped_from={self.checkpoint!r} does not exist (a recipes/gapl_ppo.py checkpoint.pt)")
-        state = load_run_checkpoint(self.checkpoint, fix=EVAL_FIX)  # a damaged file: DamagedFileError naming it
+        state = RunCheckpoint.load(self.checkpoint, fix=EVAL_FIX).state  # a damaged file: DamagedFileError naming it
         if not isinstance(state, dict) or not {"config", "distiller", "reward_norm"} <= set(state):
             raise ConfigError(f"shaped_from={self.checkpoint!r} is not a recipes/gapl_ppo.py checkpoint "
                               "(needs 'config', 'distiller' and 'reward_norm')")
@@ -85,14 +123,15 @@ class ShapedReturnScorer:
         distiller.load_state_dict(state["distiller"])
         reward_norm = RunningNorm()
         reward_norm.load_state_dict(state["reward_norm"])
+        preset = PRESETS[cfg["preset"]]
         grounder = None
-        if cfg["preset"] in ("gapl", "wo_llm"):
+        if preset.uses_grounder:
             grounder = Path(cfg["grounder"]["out"]) / "grounder.pt"
             if not grounder.is_file():
                 raise FileNotFoundError(f"the run {self.checkpoint!r} used the grounder {str(grounder)!r}, "
                                         "which does not exist any more")
         self.evaluator = None
-        if cfg["preset"] in ("gapl", "wo_sim"):
+        if preset.uses_llm:
             self.evaluator = LLMEffectEvaluator(llm_config if llm_config is not None else LLMConfig(**cfg["llm"]))
         self.env = make_gapl_env_from_config(cfg, grounder, distiller, reward_norm, self.evaluator, num_envs=1,
                                              seed=None, update_reward_norm=False)
@@ -143,8 +182,6 @@ class ShapedReturnScorer:
 
     def score_record(self, record: dict[str, Any]) -> float:
         """:meth:`score` of one ``episodes.jsonl`` record (its scenario must be the run's)."""
-        from gapl.config import ConfigError
-
         if record["scenario"] != self.scenario:
             raise ConfigError(f"episode of scenario={record['scenario']!r} cannot be scored by the run "
                               f"{self.checkpoint!r}, trained on scenario={self.scenario!r}")
@@ -157,21 +194,17 @@ class ShapedReturnScorer:
             self.evaluator.close()
 
 
-TOP_KEYS = ("episodes", "checkpoint", "out", "tolerance", "progress")
-"""The keys of :func:`run`'s config (``recipes/config/shaped_return.yaml``)."""
-
-
-def validate(cfg: dict[str, Any]) -> None:
-    """Checks :func:`run`'s config before any work (:class:`~gapl.config.ConfigError` / ``FileNotFoundError``)."""
-    from gapl.config import ConfigError, check_choice, check_float, check_keys
-
-    check_keys("config", cfg, TOP_KEYS)
-    if not isinstance(cfg["episodes"], str) or not Path(cfg["episodes"]).is_file():
-        raise FileNotFoundError(f"episodes={cfg['episodes']!r} does not exist (an episodes.jsonl of recipes/evaluate.py)")
-    if not isinstance(cfg["checkpoint"], str) or not cfg["checkpoint"]:
-        raise ConfigError(f"checkpoint={cfg['checkpoint']!r} must be a recipes/gapl_ppo.py checkpoint.pt path")
-    check_float("tolerance", cfg["tolerance"], min_value=0.0, max_value=100.0, min_inclusive=False)
-    check_choice("progress", cfg["progress"], (True, False))
+def validate(cfg: ShapedReturnConfig | Mapping[str, Any]) -> ShapedReturnConfig:
+    """The checked config of :func:`run` (:func:`gapl.config.from_mapping` of a plain dict, missing keys: the
+    defaults), before any work (:class:`~gapl.config.ConfigError` naming the field and the allowed values;
+    ``FileNotFoundError`` for a missing episodes file)."""
+    cfg = from_mapping(ShapedReturnConfig, cfg)
+    for name in ("episodes", "checkpoint"):
+        if getattr(cfg, name) == REQUIRED:
+            raise ConfigError(f"{name} is required: {name}=<path> ({field_doc(ShapedReturnConfig, name)})")
+    if not Path(cfg.episodes).is_file():
+        raise FileNotFoundError(f"episodes={cfg.episodes!r} does not exist (an episodes.jsonl of recipes/evaluate.py)")
+    return cfg
 
 
 def load_records(path: str | Path) -> list[dict[str, Any]]:
@@ -191,11 +224,11 @@ def load_records(path: str | Path) -> list[dict[str, Any]]:
     return rows
 
 
-def run(cfg: dict[str, Any]) -> dict[str, Any]:
-    """Scores every episode of ``cfg["episodes"]`` under the run ``cfg["checkpoint"]`` and returns the summary.
+def run(cfg: ShapedReturnConfig | Mapping[str, Any]) -> dict[str, Any]:
+    """Scores every episode of ``cfg.episodes`` under the run ``cfg.checkpoint`` and returns the summary.
 
-    ``cfg`` has the keys :data:`TOP_KEYS` (``recipes/config/shaped_return.yaml``); ``"{seed}"`` in the
-    checkpoint path is replaced by each episode's evaluation seed. Writes, atomically,
+    ``cfg``: a :class:`ShapedReturnConfig` or the plain dict Hydra composes from
+    ``recipes/config/shaped_return.yaml``; ``"{seed}"`` in the checkpoint path is replaced by each episode's evaluation seed. Writes, atomically,
     ``<out>/episodes.jsonl`` (the records with ``shaped_return`` filled in) and ``<out>/summary.json``
     (:func:`gapl.evaluation.metrics.summarize` + the scorers' provenance, ``wall_s``, ``steps_replayed``).
     """
@@ -204,11 +237,11 @@ def run(cfg: dict[str, Any]) -> dict[str, Any]:
     from gapl.evaluation.metrics import summarize
     from gapl.io import atomic_write_bytes, atomic_write_json, package_versions
 
-    validate(cfg)
-    records = load_records(cfg["episodes"])
-    out = Path(cfg["out"]) if cfg["out"] else Path(cfg["episodes"]).parent / "shaped"
+    cfg = validate(cfg)
+    records = load_records(cfg.episodes)
+    out = Path(cfg.out) if cfg.out else Path(cfg.episodes).parent / "shaped"
     out.mkdir(parents=True, exist_ok=True)
-    paths = {int(r["seed"]): cfg["checkpoint"].replace("{seed}", str(int(r["seed"]))) for r in records}
+    paths = {int(r["seed"]): cfg.checkpoint.replace("{seed}", str(int(r["seed"]))) for r in records}
     for seed, path in paths.items():
         if not Path(path).is_file():
             raise FileNotFoundError(f"checkpoint={path!r} (seed {seed}) does not exist")
@@ -216,10 +249,10 @@ def run(cfg: dict[str, Any]) -> dict[str, Any]:
     scorers: dict[str, ShapedReturnScorer] = {}
     steps = 0
     try:
-        for r in tqdm(records, unit="episode", desc="shaped return", disable=not cfg["progress"], dynamic_ncols=True):
+        for r in tqdm(records, unit="episode", desc="shaped return", disable=not cfg.progress, dynamic_ncols=True):
             path = paths[int(r["seed"])]
             if path not in scorers:
-                scorers[path] = ShapedReturnScorer(path, tolerance=cfg["tolerance"])
+                scorers[path] = ShapedReturnScorer(path, tolerance=cfg.tolerance)
             r["shaped_return"] = scorers[path].score_record(r)
             r.setdefault("extra", {})["shaped_from"] = path
             steps += len(r["actions"])
@@ -233,7 +266,7 @@ def run(cfg: dict[str, Any]) -> dict[str, Any]:
     summary["provenance"] = {"shaped_from": provenance, "recorded_by": records[0].get("planner")}
     summary["wall_s"] = round(time.time() - t0, 1)
     summary["steps_replayed"] = steps
-    atomic_write_json(out / "summary.json", {**summary, "config": cfg, "versions": package_versions()})
+    atomic_write_json(out / "summary.json", {**summary, "config": cfg.to_dict(), "versions": package_versions()})
     return summary
 
 

@@ -24,21 +24,24 @@ warning; the recipes retrain a damaged ``grounder.pt`` from the (intact) warm-up
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import io
 import logging
 import math
 import os
 import zipfile
-from dataclasses import asdict, dataclass
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from gapl.config import ConfigError, check_float, check_int
+from gapl.config import ConfigError, check_config, check_keys, from_mapping, interpolate, option, to_mapping
 from gapl.effects.functions import EFFECT_NAMES
+from gapl.envs import SCENARIOS
 from gapl.grounder.model import GrounderConfig, build_grounder, grounder_loss
 from gapl.io import atomic_write_bytes, package_versions, remove_stale_temps
 
@@ -68,23 +71,21 @@ def _read_torch_file(path: str | os.PathLike, what: str, fix: str) -> Any:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    lr: float = 1e-4  # Adam learning rate (paper, Appendix A)
-    batch_size: int = 128  # states per minibatch (x 5 actions)
-    max_epochs: int = 300
-    patience: int = 20  # epochs without validation improvement before stopping
-    val_fraction: float = 0.2  # fraction of *episodes* held out
-    seed: int = 0
-    psi_weight: float = 0.0  # weight of the centred-utility (advice) loss, gapl.grounder.model.grounder_loss; 0 = effects only
+    """The grounder's training settings (``train:`` of ``recipes/config/grounder.yaml``); checked on
+    construction (:func:`gapl.config.check_config`)."""
 
+    lr: float = option(1e-4, "Adam learning rate (paper, Appendix A)", min=0.0, max=1.0, min_inclusive=False)
+    batch_size: int = option(128, "states per minibatch (x 5 actions)", min=1)
+    max_epochs: int = option(300, "most training epochs", min=1)
+    patience: int = option(20, "early stopping: epochs without validation improvement before stopping", min=1)
+    val_fraction: float = option(0.2, "fraction of *episodes* held out for validation", min=0.0, max=0.9,
+                                 min_inclusive=False)
+    seed: int = option(0, "split and initialisation seed", min=0)
+    psi_weight: float = option(0.0, "weight of the centred-utility (advice) loss (gapl.grounder.model.grounder_loss); "
+                               "0: the paper's effect losses only", min=0.0, max=1e4)
 
     def __post_init__(self):
-        check_float("lr", self.lr, min_value=0.0, max_value=1.0, min_inclusive=False)
-        check_int("batch_size", self.batch_size, min_value=1)
-        check_int("max_epochs", self.max_epochs, min_value=1)
-        check_int("patience", self.patience, min_value=1)
-        check_float("val_fraction", self.val_fraction, min_value=0.0, max_value=0.9, min_inclusive=False)
-        check_int("seed", self.seed, min_value=0)
-        check_float("psi_weight", self.psi_weight, min_value=0.0, max_value=1e4)
+        check_config(self)
 
 
 def split_by_episode(episode: torch.Tensor, val_fraction: float, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -369,53 +370,90 @@ def load_grounder(
 
 
 # ------------------------------------------------------------------ the training run (recipes/train_grounder.py)
-RUN_KEYS = ("data", "scenario", "out", "limit_samples", "model", "train", "progress", "resume", "logger")
-"""The keys of :func:`run`'s config (``recipes/config/grounder.yaml``)."""
-
 DATA_SHAPE_FIELDS = ("n_vehicles", "n_features")
 """:class:`~gapl.grounder.model.GrounderConfig` fields taken from the dataset, not from the config."""
 
+MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(GrounderConfig) if f.name not in DATA_SHAPE_FIELDS)
+"""The keys of a ``model:`` section: the :class:`~gapl.grounder.model.GrounderConfig` fields a config sets."""
 
-def validate(cfg: dict[str, Any]) -> tuple[TrainConfig, dict[str, Any]]:
-    """Checks :func:`run`'s whole config; returns ``(TrainConfig, model kwargs)``. Raises ``ConfigError``
-    naming the field and the allowed values (a missing optional logger package included)."""
-    import dataclasses
+SCHEMA_NAME = "grounder_schema"
+"""Hydra ``ConfigStore`` name of :class:`GrounderRunConfig`'s defaults (``recipes/config/grounder.yaml``)."""
 
-    from gapl.config import check_choice, check_keys
-    from gapl.envs import SCENARIOS
-    from gapl.loggers import check_logger
 
-    check_keys("grounder config", cfg, RUN_KEYS)
-    check_choice("scenario", cfg.get("scenario"), SCENARIOS)
-    for key in ("data", "out"):
-        if not isinstance(cfg.get(key), str) or not cfg[key]:
-            raise ConfigError(f"{key}={cfg.get(key)!r} must be a non-empty path")
-    if cfg.get("limit_samples") is not None:
-        check_int("limit_samples", cfg["limit_samples"], min_value=1)
-    check_choice("progress", cfg.get("progress", True), (True, False))
-    check_choice("resume", cfg.get("resume", False), (True, False))
-    check_logger(cfg.get("logger", "csv"))  # a missing optional package stops here, before any data is read
-    sections = {"model": [f.name for f in dataclasses.fields(GrounderConfig) if f.name not in DATA_SHAPE_FIELDS],
-                "train": [f.name for f in dataclasses.fields(TrainConfig)]}
-    for section, allowed in sections.items():
-        if not isinstance(cfg.get(section), dict):
-            raise ConfigError(f"{section}={cfg.get(section)!r} must be a mapping with keys {sorted(allowed)}")
-        check_keys(section, cfg[section], allowed)
+def model_defaults() -> dict[str, Any]:
+    """The ``model:`` section's defaults: :class:`~gapl.grounder.model.GrounderConfig`'s, without the data's shape."""
+    return {k: v for k, v in asdict(GrounderConfig()).items() if k in MODEL_FIELDS}
+
+
+@dataclass(frozen=True)
+class GrounderRunConfig:
+    """:func:`run`'s config (``recipes/train_grounder.py``): the data, the model, the training, the output."""
+
+    data: str = option("artifacts/warmup/${scenario}", "warm-up dataset folder (meta.json + data/; recipes/warmup.py)")
+    scenario: str = option("highway", "the scenario; must match the dataset's", choices=SCENARIOS)
+    out: str = option("artifacts/grounder/${scenario}", "output directory: grounder.pt, curves.png, metrics.json, logs")
+    limit_samples: int | None = option(None, "train on the first M (state, action) samples of the training split "
+                                       "(null: all)", min=1)
+    model: dict = option(default_factory=model_defaults, doc="gapl.grounder.model.GrounderConfig without the data's "
+                         f"shape: {', '.join(MODEL_FIELDS)} (arch: transformer | mlp, the baseline; ego_relative: also "
+                         "feed each vehicle's features minus the ego's)")
+    train: TrainConfig = field(default_factory=TrainConfig)
+    progress: bool = option(True, "progress bar")
+    resume: bool = option(False, "continue from out/train_state.pt (written after every epoch)")
+    logger: str = option("csv", "csv | tensorboard | wandb | mlflow (offline; out/logs CSV always; docs/logging.md)")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The plain nested dict."""
+        return to_mapping(self)
+
+    def resolved(self) -> GrounderRunConfig:
+        """``${...}`` in ``data`` and ``out`` replaced by the config's values."""
+        return dataclasses.replace(self, data=interpolate(self, self.data), out=interpolate(self, self.out))
+
+    def model_config(self, n_vehicles: int = GrounderConfig.n_vehicles,
+                     n_features: int = GrounderConfig.n_features) -> GrounderConfig:
+        """The model's :class:`~gapl.grounder.model.GrounderConfig` for data of that shape (checks ``model:``)."""
+        try:
+            return GrounderConfig(n_vehicles=n_vehicles, n_features=n_features, **self.model)
+        except (ConfigError, ValueError) as err:
+            raise ConfigError(f"model.{err}") from None
+
+    def check(self) -> None:
+        """``model:`` as a GrounderConfig and the logger's package (before any data is read)."""
+        from gapl.loggers import check_logger
+
+        check_keys("model", self.model, MODEL_FIELDS)
+        self.model_config()  # shape fields get their defaults here; the dataset sets them later
+        check_logger(self.logger)  # a missing optional package stops here, before any data is read
+
+
+def validate(cfg: GrounderRunConfig | Mapping[str, Any]) -> GrounderRunConfig:
+    """The checked config of :func:`run` (:func:`gapl.config.from_mapping` of a plain dict, missing keys: the
+    defaults). Raises ``ConfigError`` naming the field and the allowed values (a missing optional logger
+    package included)."""
+    if isinstance(cfg, GrounderRunConfig):
+        return check_config(cfg.resolved())
+    raw = dict(cfg)
+    if isinstance(raw.get("train"), Mapping):
+        raw["train"] = in_section("train", lambda: from_mapping(TrainConfig, raw["train"], prefix="train"))
+    return check_config(from_mapping(GrounderRunConfig, raw).resolved())
+
+
+def in_section(name: str, build):
+    """``build()``, with the section ``name`` put in front of a field name its own checks report without it
+    (a config class that checks itself on construction)."""
     try:
-        tcfg = TrainConfig(**cfg["train"])
-    except (ConfigError, ValueError) as err:
-        raise ConfigError(f"train.{err}") from None
-    try:
-        GrounderConfig(**cfg["model"])  # shape fields get their defaults here; the dataset sets them later
-    except (ConfigError, ValueError) as err:
-        raise ConfigError(f"model.{err}") from None
-    return tcfg, dict(cfg["model"])
+        return build()
+    except ConfigError as err:
+        text = str(err)
+        raise ConfigError(text if text.startswith(name) else f"{name}.{text}") from None
 
 
-def run(cfg: dict[str, Any]) -> dict[str, Any]:
-    """Trains a grounder on the warm-up dataset ``cfg["data"]`` and returns its provenance.
+def run(cfg: GrounderRunConfig | Mapping[str, Any]) -> dict[str, Any]:
+    """Trains a grounder on the warm-up dataset ``cfg.data`` and returns its provenance.
 
-    ``cfg`` has the keys :data:`RUN_KEYS`. Writes to ``cfg["out"]`` (locked while the run writes):
+    ``cfg``: a :class:`GrounderRunConfig` or the plain nested dict Hydra composes from
+    ``recipes/config/grounder.yaml``. Writes to ``cfg.out`` (locked while the run writes):
     ``grounder.pt`` (:func:`save_grounder`, always written anew), ``metrics.json`` (held-out MAE /
     R^2 / AUROC / Brier per head), ``curves.png``, ``train_state.pt`` after every epoch
     (``resume=True`` continues from it) and the logs of :class:`gapl.loggers.RunLogger`.
@@ -423,49 +461,60 @@ def run(cfg: dict[str, Any]) -> dict[str, Any]:
     from gapl.effects.warmup import load_warmup
     from gapl.locks import DirLock
 
-    tcfg, model_kwargs = validate(cfg)  # before any data is read
-    data, meta = load_warmup(cfg["data"])  # verified against its checksums; a finished dataset needs no lock
-    if meta["config"]["scenario"] != cfg["scenario"]:
-        raise ValueError(f"scenario={cfg['scenario']!r} but the dataset at {cfg['data']!r} is {meta['config']['scenario']!r}")
-    with DirLock(cfg["out"], what="grounder directory (out=)"):
-        return _train_and_save(cfg, tcfg, model_kwargs, data, meta)
+    cfg = validate(cfg)  # before any data is read
+    data, meta = load_warmup(cfg.data)  # verified against its checksums; a finished dataset needs no lock
+    if meta["config"]["scenario"] != cfg.scenario:
+        raise ValueError(f"scenario={cfg.scenario!r} but the dataset at {cfg.data!r} is {meta['config']['scenario']!r}")
+    with DirLock(cfg.out, what="grounder directory (out=)"):
+        return _train_and_save(cfg, data, meta)
 
 
-def _train_and_save(cfg: dict[str, Any], tcfg: TrainConfig, model_kwargs: dict[str, Any], data, meta) -> dict[str, Any]:
+def _train_and_save(cfg: GrounderRunConfig, data, meta) -> dict[str, Any]:
     from gapl.envs import FEATURES
     from gapl.io import atomic_write_json
     from gapl.loggers import RunLogger
 
+    tcfg = cfg.train
     data = data.to_tensordict()  # into memory: the warm-up set is small
     obs, eff = data["observation"], data["effects"]
     tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
-    if cfg.get("limit_samples") is not None:
-        tr = tr[: max(1, int(cfg["limit_samples"]) // 5)]
-    mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2], **model_kwargs)
-    out = Path(cfg["out"])
+    if cfg.limit_samples is not None:
+        tr = tr[: max(1, int(cfg.limit_samples) // 5)]
+    mcfg = cfg.model_config(n_vehicles=obs.shape[1], n_features=obs.shape[2])
+    out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    logger = RunLogger(cfg.get("logger", "csv"), out)  # logs/ (CSV) + the chosen one (docs/logging.md)
+    logger = RunLogger(cfg.logger, out)  # logs/ (CSV) + the chosen one (docs/logging.md)
     try:
         model, history = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, logger=logger,
-                                        progress=cfg.get("progress", True), desc=f"grounder {cfg['scenario']}",
-                                        checkpoint=out / "train_state.pt", resume=cfg.get("resume", False))
+                                        progress=cfg.progress, desc=f"grounder {cfg.scenario}",
+                                        checkpoint=out / "train_state.pt", resume=cfg.resume)
     finally:
         logger.close()
     metrics = effect_metrics(predict(model, obs[va]).numpy(), eff[va].numpy())
     provenance = {
-        "scenario": cfg["scenario"],
+        "scenario": cfg.scenario,
         "features": list(FEATURES),
-        "data": str(Path(cfg["data"]).resolve()),
+        "data": str(Path(cfg.data).resolve()),
         "data_identity": meta["identity"],
         "data_states": meta["states"],
         "train_states": len(tr),
         "val_states": len(va),
-        "train_config": cfg["train"],
+        "train_config": to_mapping(tcfg),
         "epochs_run": history["epochs_run"],
         "best_val_loss": history["best_val"],
         "val_metrics": metrics,
     }
     save_grounder(out / "grounder.pt", model, provenance)
     atomic_write_json(out / "metrics.json", {"val_metrics": metrics, "history": history, **provenance})
-    plot_training_curves(history, out / "curves.png", f"grounder ({mcfg.arch}) on {cfg['scenario']}: {len(tr)} train states")
+    plot_training_curves(history, out / "curves.png", f"grounder ({mcfg.arch}) on {cfg.scenario}: {len(tr)} train states")
     return provenance
+
+
+def register_schema() -> None:
+    """Register :data:`SCHEMA_NAME` (the defaults of :class:`GrounderRunConfig`) in Hydra's ``ConfigStore``."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name=SCHEMA_NAME, node=GrounderRunConfig().to_dict())
+
+
+register_schema()
