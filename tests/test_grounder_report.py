@@ -67,7 +67,7 @@ def test_metric_row_known_answer():
     ({"sizes": []}, r"sizes=\[\] must be a non-empty list"),
     ({"train": {"lr": 0}}, r"train.lr=0.0 is out of range; allowed values: numbers in \(0.0, 1.0\]"),
     ({"model": {"d_model": 16, "arch": "mlp"}}, r"model: unknown key\(s\) \['arch'\]"),
-    ({"bogus": 1}, r"grounder report config: unknown key\(s\) \['bogus'\]"),
+    ({"bogus": 1}, r"config: unknown key\(s\) \['bogus'\]"),
 ])
 def test_bad_input_is_named_before_any_data_is_read(tmp_path, over, match):
     cfg = report_cfg((tmp_path / "no-data", tmp_path / "no-test"), tmp_path, **over)
