@@ -296,10 +296,12 @@ def probe_for(planner: Any, scenario: str, *, llm_config: Any = None, vehicles_c
     run_cfg = getattr(planner, "run_config", None)
     if run_cfg is None:
         return None
-    preset = run_cfg.get("preset")
+    from gapl.decision.pipeline import PRESETS
+
+    preset = PRESETS.get(run_cfg.get("preset"))
     g = Path(str(run_cfg.get("grounder", {}).get("out", ""))) / "grounder.pt"
-    grounder = str(g) if preset in ("gapl", "wo_llm") and g.is_file() else None
-    llm = llm_config if preset in ("gapl", "wo_sim") else None
+    grounder = str(g) if preset is not None and preset.uses_grounder and g.is_file() else None
+    llm = llm_config if preset is not None and preset.uses_llm else None
     if grounder is None and llm is None:
         return None
     return EffectProbe(scenario, llm_config=llm, grounder=grounder, vehicles_count=vehicles_count,
@@ -347,13 +349,14 @@ def record_policy_videos(checkpoint: str | os.PathLike, out_dir: str | os.PathLi
     ``recipes/evaluate.py seeds=[<seed>]`` (default the run's seed). Returns one dict per video
     (paths, frames, steps, crashed, env_seed)."""
     from gapl.envs import make_gym_env
-    from gapl.evaluation.planners import load_policy_checkpoint, make_planner
+    from gapl.evaluation.planners import GAPLPlanner, load_policy_checkpoint, make_planner
 
     _, run_cfg = load_policy_checkpoint(checkpoint)
     scenario, e = run_cfg["scenario"], run_cfg["env"]
     env = make_gym_env(scenario, vehicles_count=e["vehicles_count"], **dict(e["knobs"]))
     enable_rendering(env)
-    planner = make_planner("gapl" if run_cfg.get("preset") == "gapl" else "ppo", scenario=scenario,
+    planner = make_planner(GAPLPlanner.name if run_cfg.get("preset") == GAPLPlanner.required_preset else "ppo",
+                           scenario=scenario,
                            vehicles_count=e["vehicles_count"], env_knobs=dict(e["knobs"]), llm_config=llm_config,
                            checkpoint=str(checkpoint))
     probe = probe_for(planner, scenario, llm_config=llm_config, vehicles_count=e["vehicles_count"],

@@ -95,3 +95,10 @@ def test_paper_numbers_quoted():
     assert [PAPER["table1"][s]["gapl"]["cr"][0] for s in ("highway", "merge", "roundabout", "intersection")] == [
         2.18, 2.72, 4.74, 5.18]
     assert PAPER["appf"]["blue"] == (0.3, 0.6, 0.1) and all(math.isclose(sum(w), 1.0) for w in PAPER["appf"].values())
+
+
+def test_default_shaped_reward_weights_are_the_papers_best_appendix_f_entry():
+    from gapl.decision.utility import SHAPED_REWARD_WEIGHTS
+    from gapl.experiments.tables import PAPER
+
+    assert PAPER["appf"][PAPER["appf_best"]] == SHAPED_REWARD_WEIGHTS

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from gapl.config import ConfigError, check_choice, check_int, check_keys, flatten_keys
+from gapl.decision.pipeline import PRESETS
 
 # ------------------------------------------------------------------------------ evaluation episodes
 
@@ -341,7 +342,7 @@ def make_plan(cfg: CurvesConfig) -> list[Job]:
     run makes the warm-up data and the grounder every later run reuses), then the baselines."""
     est = cfg.estimate
     jobs: list[Job] = []
-    order = sorted(cfg.variants, key=lambda v: VARIANT_PRESETS[v] not in ("gapl", "wo_llm"))
+    order = sorted(cfg.variants, key=lambda v: not PRESETS[VARIANT_PRESETS[v]].uses_grounder)
     for scenario in cfg.scenarios:
         main = cfg.main[scenario]
         points = cfg.frames // cfg.every_frames + 1
