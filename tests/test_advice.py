@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import yaml
 
 from fake_openai import FakeOpenAI
 from gapl.evaluation import advice, advice_report
@@ -176,7 +175,11 @@ def test_bad_truth_sets_are_named(truth_dir, tmp_path):
 # ------------------------------------------------------------------------- recipe
 
 def recipe_cfg(**over):
-    cfg = yaml.safe_load((ROOT / "recipes" / "config" / "advice_report.yaml").read_text())
+    from omegaconf import OmegaConf
+
+    from gapl.config import load_recipe_config
+
+    cfg = OmegaConf.to_container(load_recipe_config(ROOT / "recipes" / "config" / "advice_report.yaml"), resolve=True)
     cfg.pop("hydra")
     for key, value in over.items():
         node = cfg
@@ -197,8 +200,9 @@ def save_tiny_grounder(path, scenario, n=5):
     return str(path)
 
 
-def test_yaml_truth_section_mirrors_truth_config_defaults():
+def test_recipe_truth_section_has_truth_config_defaults():
     cfg = recipe_cfg()["truth"]
+    assert cfg["out"] == "artifacts/advice/{scenario}-k{num_rollouts}-l{horizon}-s{seed}"
     defaults = advice.TruthConfig()
     for f in fields(advice.TruthConfig):
         if f.name not in ("scenario", "out"):

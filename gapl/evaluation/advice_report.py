@@ -1,6 +1,6 @@
 """The advice benchmark's report (``recipes/advice_report.py``): truth sets, scored sources, report files.
 
-For each scenario of the config (``recipes/config/advice_report.yaml``): generate (or reuse, resume,
+For each scenario of the config (:class:`AdviceReportConfig`, ``recipes/config/advice_report.yaml``): generate (or reuse, resume,
 extend) the many-rollout truth set (:func:`gapl.evaluation.advice.generate_truth`), score every
 effect source on it (the simulator with K = 1, always; the grounder checkpoint(s) in ``grounder``;
 the LLM in ``llm`` when ``llm_source``), and write ``<out>/report-<scenario>.json``,
@@ -11,31 +11,90 @@ K = 0, a bad LLM config, ...). Metrics and definitions: :mod:`gapl.evaluation.ad
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from dataclasses import fields as dc_fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gapl.config import ConfigError, check_choice, check_keys
+from gapl.config import ConfigError, check_choice, check_config, check_keys, from_mapping, option, to_mapping
 from gapl.envs import SCENARIOS
 from gapl.evaluation import advice
 from gapl.evaluation.advice import TruthConfig, check_grounder
 from gapl.io import atomic_write_json, package_versions
 from gapl.llm.evaluator import LLMConfig
 
-TOP_KEYS = ("scenarios", "truth", "generate", "grounder", "llm_source", "llm", "psi_stats", "doc", "figures", "out",
-            "progress")
-"""The keys of :func:`run`'s config (``recipes/config/advice_report.yaml``)."""
+SCHEMA_NAME = "advice_report_schema"
+"""Hydra ``ConfigStore`` name of :class:`AdviceReportConfig`'s defaults (``recipes/config/advice_report.yaml``)."""
+
+TRUTH_FIELDS = tuple(f.name for f in dc_fields(TruthConfig) if f.name != "scenario")
+"""The keys of the ``truth:`` section (:class:`gapl.evaluation.advice.TruthConfig` without ``scenario``)."""
 
 
-def truth_config(cfg: dict, scenario: str) -> TruthConfig:
+def truth_defaults() -> dict[str, Any]:
+    """The ``truth:`` section's defaults: :class:`~gapl.evaluation.advice.TruthConfig`'s, with an ``out`` per
+    scenario and truth settings (``{field}`` placeholders, replaced by :func:`truth_config`)."""
+    t = {k: v for k, v in dataclasses.asdict(TruthConfig()).items() if k in TRUTH_FIELDS}
+    return {**t, "out": "artifacts/advice/{scenario}-k{num_rollouts}-l{horizon}-s{seed}"}
+
+
+@dataclass(frozen=True)
+class AdviceReportConfig:
+    """:func:`run`'s config (``recipes/advice_report.py``)."""
+
+    scenarios: list = option(default_factory=lambda: ["highway", "merge"], doc=f"the scenarios, any of "
+                             f"{list(SCENARIOS)} (one name: a list of it)")
+    truth: dict = option(default_factory=truth_defaults, doc="gapl.evaluation.advice.TruthConfig fields but scenario "
+                         "(states, policies, checkpoint, horizon, num_rollouts, ...); '{scenario}' / '{<field>}' in "
+                         "out and checkpoint replaced")
+    generate: bool = option(True, "generate (or resume, extend) the truth sets; false: only use sets already on disk")
+    grounder: str | dict | None = option(None, "grounder.pt ('{scenario}' replaced), or a mapping {label: path}; "
+                                         "null: none")
+    llm_source: bool = option(True, "score the LLM in llm (one prompt per truth state, the training prompt)")
+    llm: LLMConfig = field(default_factory=LLMConfig)
+    psi_stats: str = option("auto", "auto: the first grounder's target_mean/std, else the truth set's | truth | "
+                            "<grounder.pt>")
+    doc: str = option("docs/advice.md", "tables go between <!-- section:<scenario> --> markers")
+    figures: str = option("docs/results/advice", "<scenario>_reliability.png")
+    out: str = option("artifacts/advice/report", "report-<scenario>.json (all metrics, by behaviour policy)")
+    progress: bool = option(True, "progress bars")
+
+    def __post_init__(self):
+        if isinstance(self.scenarios, str):
+            object.__setattr__(self, "scenarios", [self.scenarios])
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_mapping(self)
+
+    def check(self) -> None:
+        """The scenario list and the truth section's keys (its values: :func:`truth_config`)."""
+        if not isinstance(self.scenarios, list) or not self.scenarios:
+            raise ConfigError(f"scenarios={self.scenarios!r} must be a non-empty list of {list(SCENARIOS)}")
+        for s in self.scenarios:
+            check_choice("scenarios[]", s, SCENARIOS)
+        check_keys("truth", self.truth, TRUTH_FIELDS)
+
+
+def register_schema() -> None:
+    """Register :data:`SCHEMA_NAME` (the defaults of :class:`AdviceReportConfig`) in Hydra's ``ConfigStore``."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name=SCHEMA_NAME, node=AdviceReportConfig().to_dict())
+
+
+register_schema()
+
+
+def truth_config(cfg: AdviceReportConfig, scenario: str) -> TruthConfig:
     """The :class:`gapl.evaluation.advice.TruthConfig` of one scenario (``{scenario}`` / ``{field}`` replaced in paths)."""
-    t = dict(cfg["truth"])
-    check_keys("truth", t, [f.name for f in dc_fields(TruthConfig) if f.name != "scenario"])
+    t = dict(cfg.truth)
+    check_keys("truth", t, TRUTH_FIELDS)
     fields = {**t, "scenario": scenario}
     for key in ("out", "checkpoint"):
         if isinstance(t.get(key), str):
@@ -47,9 +106,9 @@ def truth_config(cfg: dict, scenario: str) -> TruthConfig:
     return TruthConfig(scenario=scenario, **t)
 
 
-def grounders_for(cfg: dict, scenario: str) -> dict[str, str]:
+def grounders_for(cfg: AdviceReportConfig, scenario: str) -> dict[str, str]:
     """``{label: path}`` of the grounder source(s) of a scenario (``grounder`` is a path or a mapping)."""
-    g = cfg["grounder"]
+    g = cfg.grounder
     if g is None:
         return {}
     if isinstance(g, str):
@@ -59,34 +118,21 @@ def grounders_for(cfg: dict, scenario: str) -> dict[str, str]:
     return {str(k): str(v).replace("{scenario}", scenario) for k, v in g.items()}
 
 
-def validate(cfg: dict) -> None:
-    """Checks the whole config before any long work (:class:`~gapl.config.ConfigError` naming the field,
-    ``FileNotFoundError`` for a missing grounder or truth set); a string ``scenarios`` becomes a list."""
-    check_keys("config", cfg, TOP_KEYS)
-    scenarios = cfg["scenarios"]
-    if isinstance(scenarios, str):
-        scenarios = cfg["scenarios"] = [scenarios]
-    if not isinstance(scenarios, list) or not scenarios:
-        raise ConfigError(f"scenarios={scenarios!r} must be a non-empty list of {list(SCENARIOS)}")
-    for s in scenarios:
-        check_choice("scenarios[]", s, SCENARIOS)
-    check_choice("generate", cfg["generate"], (True, False))
-    check_choice("llm_source", cfg["llm_source"], (True, False))
-    check_choice("progress", cfg["progress"], (True, False))
-    if not isinstance(cfg["truth"], dict):
-        raise ConfigError(f"truth={cfg['truth']!r} must be a mapping of gapl.evaluation.advice.TruthConfig fields")
-    LLMConfig(**cfg["llm"])
-    psi_stats = cfg["psi_stats"]
-    if not isinstance(psi_stats, str) or not psi_stats:
-        raise ConfigError(f"psi_stats={psi_stats!r}; allowed: auto, truth or a grounder.pt path")
-    for s in scenarios:
+def validate(cfg: AdviceReportConfig | Mapping[str, Any]) -> AdviceReportConfig:
+    """The checked config (:func:`gapl.config.from_mapping` of a plain dict, missing keys: the defaults), before
+    any long work (:class:`~gapl.config.ConfigError` naming the field, ``FileNotFoundError`` for a missing
+    grounder or truth set); a string ``scenarios`` becomes a list."""
+    cfg = check_config(cfg) if isinstance(cfg, AdviceReportConfig) else from_mapping(AdviceReportConfig, cfg)
+    psi_stats = cfg.psi_stats
+    for s in cfg.scenarios:
         tcfg = truth_config(cfg, s)
         for label, path in grounders_for(cfg, s).items():
             check_grounder(path, s, tcfg.vehicles_count)
         if psi_stats not in ("auto", "truth"):
             check_grounder(psi_stats.replace("{scenario}", s), s, tcfg.vehicles_count)
-        if not cfg["generate"] or advice.truth_is_current(tcfg):  # a set to be used as is must be whole
+        if not cfg.generate or advice.truth_is_current(tcfg):  # a set to be used as is must be whole
             advice.load_truth(tcfg.out)
+    return cfg
 
 
 def machine() -> str:
@@ -94,14 +140,14 @@ def machine() -> str:
     return f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPU cores, no GPU, Python {platform.python_version()}"
 
 
-def run_scenario(cfg: dict, scenario: str, command: str) -> dict[str, Any]:
+def run_scenario(cfg: AdviceReportConfig, scenario: str, command: str) -> dict[str, Any]:
     """The report of one scenario: its truth set (generated, resumed or extended when ``generate``), every
     source scored on it, ``<out>/report-<scenario>.json``, the reliability figure and the ``doc`` section."""
     t0 = time.time()
     tcfg = truth_config(cfg, scenario)
     t_gen = time.time()
-    if cfg["generate"]:
-        advice.generate_truth(tcfg, progress=cfg["progress"])
+    if cfg.generate:
+        advice.generate_truth(tcfg, progress=cfg.progress)
     truth = advice.load_truth(tcfg.out)
     tc = truth.config  # what the set on disk was made with (generate=false may load any set)
     sources: dict[str, np.ndarray] = {"simulator K = 1": advice.simulator_effects(truth)}
@@ -114,13 +160,13 @@ def run_scenario(cfg: dict, scenario: str, command: str) -> dict[str, Any]:
         models[label] = model
         provenance[label] = str(path)
     llm_counters = None
-    if cfg["llm_source"]:
-        lcfg = LLMConfig(**cfg["llm"])
-        pred, ok, llm_counters = advice.llm_effects(lcfg, truth, progress=cfg["progress"])
+    if cfg.llm_source:
+        lcfg = cfg.llm
+        pred, ok, llm_counters = advice.llm_effects(lcfg, truth, progress=cfg.progress)
         label = f"LLM {lcfg.model}"
         sources[label], valid[label] = pred, ok
         provenance[label] = lcfg.backend
-    psi_stats = cfg["psi_stats"]
+    psi_stats = cfg.psi_stats
     if psi_stats == "auto" and models:
         label = next(iter(models))
         mean, std = models[label].target_mean.numpy(), models[label].target_std.numpy()
@@ -134,10 +180,10 @@ def run_scenario(cfg: dict, scenario: str, command: str) -> dict[str, Any]:
         mean, std = model.target_mean.numpy(), model.target_std.numpy()
         stats_text = f"target_mean/target_std of the grounder `{path}`"
     results = {label: advice.score_source(pred, truth, mean, std, valid.get(label)) for label, pred in sources.items()}
-    fig = Path(cfg["figures"]) / f"{scenario}_reliability.png"
+    fig = Path(cfg.figures) / f"{scenario}_reliability.png"
     advice.plot_reliability(results, fig, f"crash reliability, {scenario} ({truth.states} states, "
                                           f"truth K = {tc['num_rollouts']})")
-    doc_dir = Path(cfg["doc"]).resolve().parent
+    doc_dir = Path(cfg.doc).resolve().parent
     report = {
         "command": command,
         "scenario": scenario,
@@ -158,17 +204,18 @@ def run_scenario(cfg: dict, scenario: str, command: str) -> dict[str, Any]:
         "seconds": round(time.time() - t0, 1),
         "truth_seconds": round(time.time() - t_gen, 1),
     }
-    atomic_write_json(Path(cfg["out"]) / f"report-{scenario}.json", report)
-    advice.update_doc(cfg["doc"], scenario, advice.render_section(report))
+    atomic_write_json(Path(cfg.out) / f"report-{scenario}.json", report)
+    advice.update_doc(cfg.doc, scenario, advice.render_section(report))
     return report
 
 
-def run(cfg: dict, command: str) -> list[dict]:
-    """Validates the whole config (:func:`validate`), then :func:`run_scenario` for each of ``cfg["scenarios"]``.
+def run(cfg: AdviceReportConfig | Mapping[str, Any], command: str) -> list[dict]:
+    """Validates the whole config (:func:`validate`; an :class:`AdviceReportConfig` or the plain nested dict
+    Hydra composes), then :func:`run_scenario` for each of ``cfg.scenarios``.
 
     ``command`` is the command line recorded in each report (and in ``doc``)."""
-    validate(cfg)
-    return [run_scenario(cfg, s, command) for s in cfg["scenarios"]]
+    cfg = validate(cfg)
+    return [run_scenario(cfg, s, command) for s in cfg.scenarios]
 
 
 def format_summary(report: dict) -> str:
