@@ -1,15 +1,22 @@
-"""Cells at a time: wall time of recipes/paper_tables.py with workers=1 vs workers=2, same plan.
+"""Cells at a time on Ray: wall time of recipes/paper_tables.py with workers=1 vs workers=2 (the
+embedded Ray's CPUs), same plan, and Ray's overhead per cell.
 
-    python bench/bench_paper_tables.py [--frames 1024] [--episodes 4] [--samples 200] [--repeats 1]
+    python bench/bench_paper_tables.py [--frames 1024] [--frames-per-batch 256] [--num-envs 4]
+        [--episodes 4] [--samples 200] [--vehicles 10] [--grounder-epochs 20] [--repeats 1] [--noop-tasks 8]
 
-Both runs use a fresh runs/artifacts/out directory each (nothing is reused) and the same small plan:
-Table 1 on merge with GAPL, plain PPO, IDM/MOBIL and random, 1 seed; training with the recipe's
-4 envs (``ppo.num_envs``, as in the small budget), ``--frames`` frames, ``--samples`` warm-up samples
-(10 vehicles), ``--episodes`` evaluation episodes, and every evaluation scored for its shaped return.
-That is 1 artifact + 2 training + 4 evaluation + 4 score cells. The order of the two configurations
-alternates over ``--repeats``. The printed ratio is what ``estimate.parallel_speedup`` in
-``recipes/config/paper_tables.yaml`` assumes (1.4). Machine-dependent: the 2 cores here. The pool it
-measures: :func:`gapl.experiments.runner.execute`.
+Both runs use a fresh runs/artifacts/out directory each (nothing is reused) and the same plan:
+Table 1 on merge with GAPL, plain PPO, IDM/MOBIL and random, 1 seed; training with ``--num-envs``
+envs, ``--frames`` frames, ``--samples`` warm-up samples of ``--vehicles`` vehicles, ``--episodes``
+evaluation episodes, and every evaluation scored for its shaped return. That is 1 artifact + 2
+training + 4 evaluation + 4 score cells. The order of the two configurations alternates over
+``--repeats``. The printed ratio is what ``estimate.parallel_speedup`` in
+``recipes/config/paper_tables.yaml`` assumes. Machine-dependent: the 2 cores here.
+
+Ray's overhead per cell, two ways: (a) in the workers=1 run, the time :func:`gapl.experiments.runner.execute`
+spent beyond the sum of the cells' own wall times (``result.json``'s ``wall_s``), per cell: Ray's start
+and stop, a fresh worker process per cell with its imports (gapl, torch), scheduling; (b) Ray alone:
+``--noop-tasks`` chained no-op tasks with the cells' options (``max_calls=1``: a fresh worker process
+each, the cells' ``runtime_env``) on an embedded Ray, per task.
 """
 
 from __future__ import annotations
@@ -30,11 +37,11 @@ def run_plan(workers: int, root: Path, args) -> dict:
     cmd = [sys.executable, str(ROOT / "recipes" / "paper_tables.py"), "budget=tiny", "tables=[table1]",
            f"workers={workers}", f"runs={root / 'runs'}", f"artifacts={root / 'art'}", f"out={root / 'out'}",
            f"llm.cache_path={root / 'c.sqlite'}", "progress=false",
-           f"{b}.frames={args.frames}", f"{b}.frames_per_batch=256", f"{b}.num_envs=4",
+           f"{b}.frames={args.frames}", f"{b}.frames_per_batch={args.frames_per_batch}", f"{b}.num_envs={args.num_envs}",
            f"{b}.eval_episodes={args.episodes}", f"{b}.eval_max_steps=null", f"{b}.warmup_samples={args.samples}",
-           f"{b}.vehicles_count=10", f"{b}.grounder.max_epochs=20", f"{b}.train_overrides={{}}",
-           f"{b}.table1.methods=[gapl,ppo,idm_mobil,random]", f"{b}.table1.scenarios=[merge]",
-           f"{b}.table4.scenarios=[merge]"]
+           f"{b}.vehicles_count={args.vehicles}", f"{b}.grounder.max_epochs={args.grounder_epochs}",
+           f"{b}.train_overrides={{}}", f"{b}.table1.methods=[gapl,ppo,idm_mobil,random]",
+           f"{b}.table1.scenarios=[merge]", f"{b}.table4.scenarios=[merge]"]
     t0 = time.perf_counter()
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -46,15 +53,48 @@ def run_plan(workers: int, root: Path, args) -> dict:
     by_kind: dict[str, float] = {}
     for rec in cells.values():
         by_kind[rec["kind"]] = by_kind.get(rec["kind"], 0.0) + rec["wall_s"]
-    return {"wall_s": wall, "cells": len(cells), "cell_s": sum(by_kind.values()), "by_kind": by_kind}
+    return {"wall_s": wall, "execute_s": results["run"].get("execute_wall_s", 0.0), "cells": len(cells),
+            "cell_s": sum(by_kind.values()), "by_kind": by_kind}
+
+
+def noop(*_needed):
+    return time.time()
+
+
+def ray_task_overhead(n: int) -> dict:
+    """Seconds per chained no-op task (fresh worker process each), and Ray's start and stop."""
+    import os
+
+    import ray
+
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    t0 = time.perf_counter()
+    ray.init(address="local", num_cpus=1, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    start = time.perf_counter() - t0
+    task = ray.remote(max_calls=1)(noop).options(num_cpus=1, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+    ray.get(task.remote())  # the runtime env's first setup
+    t0 = time.perf_counter()
+    ref = None
+    for _ in range(n):
+        ref = task.remote(*([ref] if ref is not None else []))
+    ray.get(ref)
+    per_task = (time.perf_counter() - t0) / n
+    t0 = time.perf_counter()
+    ray.shutdown()
+    return {"start_s": start, "per_task_s": per_task, "stop_s": time.perf_counter() - t0}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1024)
+    ap.add_argument("--frames-per-batch", type=int, default=256)
+    ap.add_argument("--num-envs", type=int, default=4)
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--samples", type=int, default=200)
+    ap.add_argument("--vehicles", type=int, default=10)
+    ap.add_argument("--grounder-epochs", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--noop-tasks", type=int, default=8)
     args = ap.parse_args()
     rows = []
     for r in range(args.repeats):
@@ -62,16 +102,25 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as d:
                 m = run_plan(workers, Path(d), args)
             rows.append((workers, m))
-            print(f"workers={workers}: {m['wall_s']:.0f} s wall, {m['cells']} cells, {m['cell_s']:.0f} s of cell time "
+            print(f"workers={workers}: {m['wall_s']:.0f} s wall ({m['execute_s']:.0f} s running cells), {m['cells']} "
+                  f"cells, {m['cell_s']:.0f} s of cell time "
                   f"({', '.join(f'{k} {v:.0f} s' for k, v in sorted(m['by_kind'].items()))})", flush=True)
-    best = {w: min(m["wall_s"] for ww, m in rows if ww == w) for w in (1, 2)}
+    best = {w: min((m for ww, m in rows if ww == w), key=lambda m: m["wall_s"]) for w in (1, 2)}
     print()
-    print("| workers | wall [s] (best of repeats) | cells | sum of cell wall times [s] |")
-    print("|---:|---:|---:|---:|")
+    print("| workers | wall [s] (best of repeats) | running cells [s] | cells | sum of cell wall times [s] |")
+    print("|---:|---:|---:|---:|---:|")
     for w in (1, 2):
-        m = min((m for ww, m in rows if ww == w), key=lambda m: m["wall_s"])
-        print(f"| {w} | {best[w]:.0f} | {m['cells']} | {m['cell_s']:.0f} |")
-    print(f"\nspeed-up of workers=2 over workers=1 (wall, same plan, same run): {best[1] / best[2]:.2f}x")
+        m = best[w]
+        print(f"| {w} | {m['wall_s']:.0f} | {m['execute_s']:.0f} | {m['cells']} | {m['cell_s']:.0f} |")
+    print(f"\nspeed-up of workers=2 over workers=1 (wall, same plan, same run): "
+          f"{best[1]['wall_s'] / best[2]['wall_s']:.2f}x (running cells only: "
+          f"{best[1]['execute_s'] / best[2]['execute_s']:.2f}x)")
+    one = best[1]
+    print(f"overhead per cell, workers=1 (running cells - sum of cell times) / cells: "
+          f"{(one['execute_s'] - one['cell_s']) / one['cells']:.2f} s")
+    ov = ray_task_overhead(args.noop_tasks)
+    print(f"Ray alone: {ov['per_task_s']:.2f} s per chained no-op task in a fresh worker process; embedded Ray "
+          f"start {ov['start_s']:.1f} s, stop {ov['stop_s']:.1f} s")
 
 
 if __name__ == "__main__":

@@ -2,15 +2,16 @@
 
 Config: ``recipes/config/paper_tables.yaml``; how to run and what each budget shrinks:
 ``docs/paper_tables.md``. The command line over :func:`gapl.experiments.paper_tables.run` (the plan
-of cells: :mod:`gapl.experiments.plan`; the process pool: :mod:`gapl.experiments.runner`; the
+of cells: :mod:`gapl.experiments.plan`; cells as Ray tasks: :mod:`gapl.experiments.runner`; the
 report: :mod:`gapl.experiments.report`).
 
     python recipes/paper_tables.py budget=small dry_run=true           # the plan, every cell's command
     python recipes/paper_tables.py budget=small tables=[table1,table4] # only some tables
     python recipes/paper_tables.py budget=small report_only=true       # tables from the finished cells
+    python recipes/paper_tables.py budget=small cluster.address=auto   # on the Ray cluster of this machine
 
 A rerun skips finished cells and continues killed training runs from their checkpoint.
-Exit status: 2 for bad config (before any work), 1 when cells failed.
+Exit status: 2 for bad config (before any work), 1 when cells failed, 130 on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -41,6 +42,9 @@ def main(cfg: DictConfig) -> None:
     except RuntimeError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
+    except KeyboardInterrupt:
+        print("interrupted; finished cells are kept, a rerun continues", file=sys.stderr)
+        sys.exit(130)
 
 
 if __name__ == "__main__":

@@ -19,9 +19,10 @@ with a ``result.json`` written atomically when it finishes:
   reward (:func:`gapl.evaluation.shaped_return.run`; ``recipes/shaped_return.py``).
 
 Cells shared by several tables (GAPL on highway is in Tables 1 and 2, Fig. 3 at L = 10 and
-Appendix F's blue) are one cell. Cells run ``workers`` at a time, each in a fresh process
-(:mod:`gapl.experiments.runner`); a rerun skips finished cells, continues killed training runs from
-their checkpoint and refuses a cell directory made with another config. Then the report
+Appendix F's blue) are one cell. Cells run as Ray tasks, each in a fresh worker process
+(:mod:`gapl.experiments.runner`), on an embedded Ray with ``workers`` CPUs or on the cluster at
+``cluster.address`` (:mod:`gapl.experiments.ray_cluster`); a rerun skips finished cells, continues
+killed training runs from their checkpoint and refuses a cell directory made with another config. Then the report
 (:mod:`gapl.experiments.report`): ``tables.md``, ``results.json``, PNGs.
 """
 
@@ -33,7 +34,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gapl.experiments.plan import check_existing, estimate, make_plan, needed, selected_tables, validate
+from gapl.experiments.plan import (check_existing, estimate, estimate_on_cluster, make_plan, needed, selected_tables,
+                                   validate)
 from gapl.experiments.report import write_report
 from gapl.experiments.runner import execute
 
@@ -56,11 +58,17 @@ def run(cfg: dict[str, Any], command: str | None = None) -> dict[str, Any]:
 
     # Estimate
     est = estimate(cells, keys, cfg)
-    print(f"paper_tables budget={cfg['budget']} tables={selected}: {est['cells']} cells, {est['to_run']} to run "
-          f"(estimated {est['serial_s'] / 60:.0f} min of single-cell time: warm-up/grounder "
-          f"{est['artifact_s'] / 60:.0f}, training {est['train_s'] / 60:.0f}, evaluation {est['eval_s'] / 60:.0f}, "
-          f"shaped-return scoring {est['score_s'] / 60:.0f}; "
-          f"~{est['wall_s'] / 60:.0f} min wall with workers={cfg['workers']})", flush=True)
+    line = (f"paper_tables budget={cfg['budget']} tables={selected}: {est['cells']} cells, {est['to_run']} to run "
+            f"(estimated {est['serial_s'] / 60:.0f} min of single-cell time: warm-up/grounder "
+            f"{est['artifact_s'] / 60:.0f}, training {est['train_s'] / 60:.0f}, evaluation {est['eval_s'] / 60:.0f}, "
+            f"shaped-return scoring {est['score_s'] / 60:.0f}; "
+            f"~{est['wall_s'] / 60:.0f} min wall with workers={cfg['workers']})")
+    if cfg["dry_run"]:  # and on a cluster of cluster.nodes machines
+        on = estimate_on_cluster(cells, keys, cfg)
+        line += (f"; on a cluster of cluster.nodes={on['nodes']} machines x cluster.cpus_per_node="
+                 f"{on['cpus_per_node']} cores: ~{on['wall_s'] / 60:.0f} min wall (critical path "
+                 f"~{on['critical_path_s'] / 60:.0f} min)")
+    print(line, flush=True)
     if cfg["dry_run"]:
         for k in keys:
             c = cells[k]
@@ -78,6 +86,7 @@ def run(cfg: dict[str, Any], command: str | None = None) -> dict[str, Any]:
     run_info = {"command": command or f"python recipes/paper_tables.py budget={cfg['budget']}",
                 "date": _dt.datetime.now().isoformat(timespec="seconds"), "wall_s": round(time.time() - t0, 1),
                 "ran": status["ran"], "skipped": status["skipped"], "failed": status["failed"],
+                "execute_wall_s": status.get("wall_s", 0.0),
                 "cells_wall_s": round(cells_wall, 1), "estimate": est, "tables": selected}
     results = write_report(cfg, cells, tables, selected, run_info, Path(cfg["out"]))
     print(f"wrote {Path(cfg['out']) / 'tables.md'} and results.json ({run_info['wall_s']:.0f} s; "

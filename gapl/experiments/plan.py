@@ -10,7 +10,8 @@
   shared by several tables are one cell); a larger warm-up of the same scenario and L starts from the
   smaller one's episodes (episode ``e`` depends only on the seed and ``e``, so it is a prefix).
 * :func:`needed` (the cells the selected tables read, dependencies first), :func:`check_existing`
-  (refuse a cell directory made with another config), :func:`estimate` (the time model).
+  (refuse a cell directory made with another config), :func:`estimate` (the time model) and
+  :func:`estimate_on_cluster` (the same cells on ``cluster.nodes`` machines).
 * :func:`compose`: the resolved config a recipe's command line would run (reads its Hydra YAML).
 """
 
@@ -29,6 +30,7 @@ from omegaconf import OmegaConf
 
 from gapl.config import ConfigError, check_choice, check_float, check_int, check_keys, load_recipe_config
 from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM, PRESETS
+from gapl.experiments.ray_cluster import ClusterConfig, cluster_estimate
 from gapl.llm.evaluator import LLMConfig
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -37,8 +39,8 @@ TABLES = ("table1", "table2", "table3", "fig3", "appf", "table4")
 """The tables and figures ``tables=`` selects from (``all``: every one)."""
 BUDGETS = ("tiny", "small", "paper")
 """The ``budget=`` values; each is a section of ``budgets`` in the YAML with every :data:`BUDGET_KEYS` key."""
-TOP_KEYS = ("budget", "tables", "out", "runs", "artifacts", "workers", "horizon", "dry_run", "report_only", "progress",
-            "llm", "method_labels", "weight_configs", "case_study", "estimate", "budgets")
+TOP_KEYS = ("budget", "tables", "out", "runs", "artifacts", "workers", "retries", "cluster", "horizon", "dry_run",
+            "report_only", "progress", "llm", "method_labels", "weight_configs", "case_study", "estimate", "budgets")
 BUDGET_KEYS = ("seeds", "sensitivity_seeds", "frames", "frames_per_batch", "num_envs", "eval_episodes",
                "eval_max_steps", "warmup_samples", "vehicles_count", "grounder", "train_overrides", "table1", "table2",
                "table3", "fig3", "appf", "table4")
@@ -107,6 +109,8 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
     for t in tables:
         check_choice("tables[]", t, TABLES)
     check_int("workers", cfg["workers"], min_value=1, max_value=16)
+    check_int("retries", cfg["retries"], min_value=0, max_value=10)
+    ClusterConfig.from_dict(cfg.get("cluster"))
     check_int("horizon", cfg["horizon"], min_value=1, max_value=100)
     for key in ("dry_run", "report_only", "progress"):
         check_choice(key, cfg[key], (True, False))
@@ -530,3 +534,19 @@ def estimate(cells: dict[str, Cell], keys: list[str], cfg: dict[str, Any]) -> di
                for kind in ("artifact", "train", "eval", "score")}
     return {"cells": len(keys), "to_run": len(todo), "serial_s": serial, "wall_s": serial / speedup,
             **{f"{k}_s": v for k, v in by_kind.items()}}
+
+
+def estimate_on_cluster(cells: dict[str, Cell], keys: list[str], cfg: dict[str, Any]) -> dict[str, float]:
+    """Estimated wall seconds of the unfinished ``keys`` on ``cluster.nodes`` machines of
+    ``cluster.cpus_per_node`` cores (:func:`gapl.experiments.ray_cluster.cluster_estimate`: each cell
+    its single-cell estimate, holding the CPUs its Ray task declares, after the cells it needs).
+    Returns ``{"nodes", "cpus_per_node", "wall_s", "critical_path_s"}``."""
+    from gapl.experiments.runner import cell_cpus, cell_threads
+
+    cluster = ClusterConfig.from_dict(cfg.get("cluster"))
+    todo = [k for k in keys if not cells[k].done]
+    threads = cell_threads(cfg["workers"])
+    out = cluster_estimate({k: cells[k].estimate_s for k in todo}, {k: cells[k].deps for k in todo},
+                           {k: cell_cpus(cells[k], threads) for k in todo}, cluster.nodes,
+                           cluster.estimate_cpus_per_node)
+    return {"nodes": cluster.nodes, "cpus_per_node": cluster.estimate_cpus_per_node, **out}

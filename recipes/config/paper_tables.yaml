@@ -7,7 +7,14 @@ tables: all                # all, or a list of: table1 table2 table3 fig3 appf t
 out: docs/results/${budget}
 runs: runs/paper/${budget} # one directory per cell (training run / evaluation)
 artifacts: artifacts/paper # warm-up data and grounders, one per (scenario, N, L, samples); shared by budgets
-workers: 2                 # cells run at the same time (separate processes)
+workers: 2                 # CPUs of the embedded Ray: cells at the same time (each a fresh process)
+retries: 2                 # times a cell whose worker process died is run again (it resumes)
+cluster:                   # where cells run: gapl/experiments/ray_cluster.py ClusterConfig (docs/paper_tables.md)
+  address: null            # null: embedded Ray on this machine; auto | ray://host:port | host:port: join that cluster
+  dashboard: false         # the embedded Ray's dashboard (needs ray[default])
+  connect_timeout_s: 30    # a cluster at address must answer within this, else the job stops naming cluster.address
+  nodes: 1                 # dry_run's cluster estimate: machines ...
+  cpus_per_node: null      # ... of this many cores (null: this machine's)
 horizon: 10                # L of every table but Fig. 3 (warm-up rollouts, LLM prompt)
 dry_run: false             # print the plan and the time estimate, run nothing
 report_only: false         # write the tables from the cells finished so far, run nothing
