@@ -1,6 +1,7 @@
 """Learning curves of GAPL, plain PPO, w/o LLM and w/o SIM: ``python recipes/learning_curves.py scenarios=[merge]``.
 
-Config: ``recipes/config/learning_curves.yaml``; library: :mod:`gapl.experiments.curves`; docs: ``docs/learning_curves.md``.
+Config: ``recipes/config/learning_curves.yaml`` (fields: :class:`gapl.experiments.curves.CurvesConfig`); library:
+:mod:`gapl.experiments.curves`; docs: ``docs/learning_curves.md``.
 Runs ``recipes/gapl_ppo.py`` (one run per scenario, variant and seed, ``resume=true``, a curve point every
 ``every_frames`` frames) and ``recipes/evaluate.py`` (the baselines, on the same evaluation episodes) as
 subprocesses, ``workers`` at a time; finished runs are skipped, so the plan spreads over several
@@ -16,10 +17,10 @@ import sys
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from gapl.experiments.curves import estimate, job_done, make_plan, run_plan, validate, write_outputs  # + its schema
+
 
 def run(raw: dict) -> dict:
-    from gapl.experiments.curves import estimate, job_done, make_plan, run_plan, validate, write_outputs
-
     cfg = validate(raw)
     jobs = make_plan(cfg)
     est = estimate(jobs, cfg)

@@ -160,7 +160,9 @@ def curves_cfg(tmp_path: Path, **extra):
     from gapl.experiments.curves import validate
     from omegaconf import OmegaConf
 
-    raw = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "learning_curves.yaml"))
+    from gapl.config import load_recipe_config
+
+    raw = OmegaConf.to_container(load_recipe_config(ROOT / "recipes" / "config" / "learning_curves.yaml"))
     raw.pop("hydra")
     raw.update({"scenarios": ["merge"], "variants": ["gapl", "ppo"], "seeds": [0, 1, 2], "frames": 16,
                 "every_frames": 8, "curve_episodes": 2, "baselines": ["idm_mobil"], "runs": str(tmp_path / "runs"),

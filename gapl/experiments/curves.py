@@ -20,6 +20,7 @@ Example:
 
 from __future__ import annotations
 
+import copy
 import csv
 import io
 import json
@@ -33,7 +34,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gapl.config import ConfigError, check_choice, check_int, check_keys, flatten_keys
+from gapl.config import ConfigError, check_choice, check_config, check_int, check_keys, flatten_keys, \
+    from_mapping, option, to_mapping
 from gapl.decision.pipeline import PRESETS
 
 # ------------------------------------------------------------------------------ evaluation episodes
@@ -165,34 +167,94 @@ PLOT_METRICS = (("success_rate", "success rate"), ("collision_rate", "collision 
 
 SCENARIOS = ("highway", "merge", "roundabout", "intersection")
 
-CONFIG_KEYS = ("scenarios", "variants", "seeds", "frames", "every_frames", "curve_episodes", "baselines", "runs",
-               "out", "workers", "dry_run", "aggregate_only", "progress", "train", "evaluate", "estimate")
-
 ESTIMATE_KEYS = ("train_frames_per_s", "eval_steps_per_s", "episode_steps", "warmup_samples_per_s", "run_start_s",
                  "rollout_slowdown")
+
+ESTIMATE_DEFAULTS: dict[str, Any] = {
+    "train_frames_per_s": {"highway": 30, "merge": 42, "roundabout": 24, "intersection": 16},  # 4 envs, GAPL stack
+    # one env, stack built per point: highway measured (plain PPO, 8 episodes in 38 s, loaded machine), others
+    # scaled by env speed
+    "eval_steps_per_s": {"highway": 6, "merge": 9, "roundabout": 5, "intersection": 3},
+    "episode_steps": {"highway": 30, "merge": 20, "roundabout": 11, "intersection": 13},
+    "warmup_samples_per_s": {"highway": 18, "merge": 40, "roundabout": 12, "intersection": 7.9},
+    "run_start_s": 15,  # process start, imports, env construction
+    "rollout_slowdown": 25,  # the rollout baseline's time per step over a plain env step (5 actions x L steps)
+}
+"""Single-run speeds on this machine (2 cores), used only for the estimate printed before work."""
+
+SCHEMA_NAME = "learning_curves_schema"
+"""Hydra ``ConfigStore`` name of :class:`CurvesConfig`'s defaults (``recipes/config/learning_curves.yaml``)."""
 
 
 @dataclass
 class CurvesConfig:
-    """``recipes/config/learning_curves.yaml`` as checked values (defaults live in the yaml only)."""
+    """``recipes/learning_curves.py``'s config as checked values (:func:`validate`); ``main`` is filled by
+    :func:`validate` (the composed ``recipes/gapl_ppo.py`` config per scenario), not configured."""
 
-    scenarios: list[str]          # any of SCENARIOS
-    variants: list[str]           # any of VARIANT_PRESETS
-    seeds: list[int]              # training seeds; one run per (scenario, variant, seed)
-    frames: int                   # ppo.total_frames of every run
-    every_frames: int             # eval.every_frames of every run (> 0, a multiple of ppo.frames_per_batch)
-    curve_episodes: int           # eval.curve_episodes of every run and episodes of every baseline
-    baselines: list[str]          # any of BASELINES
-    runs: str                     # runs/<scenario>/<variant>-s<seed>, runs/<scenario>/<baseline>
-    out: str                      # curves-<scenario>.csv/.png and curves.md
-    workers: int                  # subprocesses at a time (1 or 2)
-    dry_run: bool                 # print the plan and the time estimate, run nothing
-    aggregate_only: bool          # write the outputs from the runs finished so far, run nothing
-    progress: bool                # one line per finished run
-    train: dict[str, Any]         # extra recipes/gapl_ppo.py overrides (dotted keys), "{scenario}" replaced
-    evaluate: dict[str, Any]      # extra recipes/evaluate.py overrides for the baselines
-    estimate: dict[str, Any]      # speeds of this machine for the time estimate
-    main: dict[str, dict[str, Any]] = field(default_factory=dict)  # the composed gapl_ppo config per scenario
+    scenarios: list = option(default_factory=lambda: ["highway"], doc=f"any of {list(SCENARIOS)}")
+    variants: list = option(default_factory=lambda: list(VARIANT_PRESETS), doc="gapl (preset=gapl), ppo "
+                            "(preset=wo_distiller), wo_llm, wo_sim")
+    seeds: list = option(default_factory=lambda: [0, 1, 2], doc="training seeds (same initial policy per seed "
+                         "across variants); one run per (scenario, variant, seed)")
+    frames: int = option(32768, "ppo.total_frames of every run; a multiple of every_frames", min=1)
+    every_frames: int = option(2048, "eval.every_frames: a curve point every so many frames (and at frame 0); a "
+                               "multiple of ppo.frames_per_batch (256 by default)", min=1)
+    curve_episodes: int = option(8, "eval.curve_episodes of every run, episodes of every baseline", min=1,
+                                 max=100_000)
+    baselines: list = option(default_factory=lambda: list(BASELINES), doc="reference lines (recipes/evaluate.py; "
+                             "rollout with planner_options.top_k=5)")
+    runs: str = option("runs/curves", "<runs>/<scenario>/<variant>-s<seed> and <runs>/<scenario>/<baseline>")
+    out: str = option("docs/results/curves", "curves-<scenario>.csv, curves-<scenario>.png, curves.md")
+    workers: int = option(1, "subprocesses at a time: 1 or 2 (this machine has 2 cores)", min=1, max=2)
+    dry_run: bool = option(False, "print the plan and the time estimate, run nothing")
+    aggregate_only: bool = option(False, "write the outputs from the runs finished so far, run nothing")
+    progress: bool = option(True, "one line per finished run")
+    train: dict = option(default_factory=dict, doc="extra recipes/gapl_ppo.py overrides of every run (dotted keys or "
+                         "nested), e.g. +train.env.vehicles_count=5; '{scenario}' in a string is replaced; warm-up and "
+                         "grounder: gapl_ppo's own warmup.out / grounder.out (shared by every run of a scenario)")
+    evaluate: dict = option(default_factory=dict, doc="extra recipes/evaluate.py overrides of the baselines")
+    estimate: dict = option(default_factory=lambda: copy.deepcopy(ESTIMATE_DEFAULTS), doc="single-run speeds of "
+                            f"this machine for the time estimate: {', '.join(ESTIMATE_KEYS)}")
+    main: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The plain nested dict of the configured fields (``main`` left out)."""
+        return {k: v for k, v in to_mapping(self).items() if k != "main"}
+
+    def check(self) -> None:
+        """The lists (non-empty, no duplicates, allowed values), the plan's own train keys and the estimate's keys."""
+        for name, allowed in (("scenarios", SCENARIOS), ("variants", VARIANT_PRESETS), ("seeds", None)):
+            _nonempty_list(name, getattr(self, name), allowed)
+        for s in self.seeds:
+            check_int("seeds[]", s, min_value=0)
+        if not isinstance(self.baselines, list) or len(set(self.baselines)) != len(self.baselines):
+            raise ConfigError(f"baselines={self.baselines!r} must be a list without duplicates; allowed values: "
+                              f"{list(BASELINES)}")
+        for b in self.baselines:
+            check_choice("baselines[]", b, BASELINES)
+        fixed = sorted(set(flatten_keys(self.train)) & set(FIXED_TRAIN_KEYS))
+        if fixed:
+            raise ConfigError(f"train: {fixed} are set by the plan; use the top-level fields instead "
+                              "(scenarios, variants, seeds, frames, every_frames, curve_episodes, runs)")
+        check_keys("estimate", self.estimate, ESTIMATE_KEYS)
+
+
+def _nonempty_list(name: str, value: Any, allowed: Sequence[Any] | None = None) -> None:
+    if not isinstance(value, list) or not value:
+        hint = f"; allowed values: {list(allowed)}" if allowed else ""
+        raise ConfigError(f"{name}={value!r} must be a non-empty list{hint}")
+    if len(set(map(str, value))) != len(value):
+        raise ConfigError(f"{name}={value!r} has duplicates")
+    for v in value:
+        if allowed is not None:
+            check_choice(f"{name}[]", v, allowed)
+
+
+def register_schema() -> None:
+    """Register :data:`SCHEMA_NAME` (the defaults of :class:`CurvesConfig`) in Hydra's ``ConfigStore``."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name=SCHEMA_NAME, node=CurvesConfig().to_dict())
 
 
 def _for_scenario(overrides: dict[str, Any], scenario: str) -> dict[str, Any]:
@@ -236,52 +298,12 @@ def compose_main(overrides: dict[str, Any]) -> dict[str, Any]:
     return OmegaConf.to_container(merged, resolve=True)
 
 
-def validate(raw: dict[str, Any]) -> CurvesConfig:
-    """Check every field before any work; ``ConfigError`` names the field and the allowed values."""
-    check_keys("config", raw, CONFIG_KEYS)
-
-    def nonempty_list(name: str, allowed: Sequence[Any] | None = None) -> list[Any]:
-        value = raw[name]
-        if not isinstance(value, list) or not value:
-            hint = f"; allowed values: {list(allowed)}" if allowed else ""
-            raise ConfigError(f"{name}={value!r} must be a non-empty list{hint}")
-        if len(set(map(str, value))) != len(value):
-            raise ConfigError(f"{name}={value!r} has duplicates")
-        for v in value:
-            if allowed is not None:
-                check_choice(f"{name}[]", v, allowed)
-        return list(value)
-
-    scenarios = nonempty_list("scenarios", SCENARIOS)
-    variants = nonempty_list("variants", VARIANT_PRESETS)
-    seeds = nonempty_list("seeds")
-    for s in seeds:
-        check_int("seeds[]", s, min_value=0)
-    baselines = raw["baselines"]
-    if not isinstance(baselines, list) or len(set(baselines)) != len(baselines):
-        raise ConfigError(f"baselines={baselines!r} must be a list without duplicates; allowed values: {list(BASELINES)}")
-    for b in baselines:
-        check_choice("baselines[]", b, BASELINES)
-    check_int("frames", raw["frames"], min_value=1)
-    check_int("every_frames", raw["every_frames"], min_value=1)
-    check_int("curve_episodes", raw["curve_episodes"], min_value=1, max_value=100_000)
-    check_int("workers", raw["workers"], min_value=1, max_value=2)
-    for key in ("dry_run", "aggregate_only", "progress"):
-        check_choice(key, raw[key], (True, False))
-    for key in ("train", "evaluate"):
-        if not isinstance(raw[key], dict):
-            raise ConfigError(f"{key}={raw[key]!r} must be a mapping of overrides, e.g. {{env.vehicles_count: 5}}")
-    fixed = sorted(set(flatten_keys(raw["train"])) & set(FIXED_TRAIN_KEYS))
-    if fixed:
-        raise ConfigError(f"train: {fixed} are set by the plan; use the top-level fields instead "
-                          "(scenarios, variants, seeds, frames, every_frames, curve_episodes, runs)")
-    est = raw["estimate"]
-    check_keys("estimate", est, ESTIMATE_KEYS)
-    cfg = CurvesConfig(scenarios=scenarios, variants=variants, seeds=seeds, frames=raw["frames"],
-                       every_frames=raw["every_frames"], curve_episodes=raw["curve_episodes"], baselines=baselines,
-                       runs=str(raw["runs"]), out=str(raw["out"]), workers=raw["workers"], dry_run=raw["dry_run"],
-                       aggregate_only=raw["aggregate_only"], progress=raw["progress"], train=dict(raw["train"]),
-                       evaluate=dict(raw["evaluate"]), estimate=dict(est))
+def validate(raw: CurvesConfig | dict[str, Any]) -> CurvesConfig:
+    """The checked config (:func:`gapl.config.from_mapping` of a plain dict, missing keys: the defaults), before
+    any work; ``ConfigError`` names the field and the allowed values. Fills ``main``."""
+    cfg = check_config(raw) if isinstance(raw, CurvesConfig) else from_mapping(CurvesConfig, raw)
+    cfg.train, cfg.evaluate, cfg.estimate = dict(cfg.train), dict(cfg.evaluate), dict(cfg.estimate)
+    scenarios, seeds, est = cfg.scenarios, cfg.seeds, cfg.estimate
     for scenario in scenarios:
         for key in ("train_frames_per_s", "eval_steps_per_s", "episode_steps", "warmup_samples_per_s"):
             if not isinstance(est[key], dict) or not isinstance(est[key].get(scenario), (int, float)):
@@ -654,3 +676,6 @@ def write_outputs(cfg: CurvesConfig) -> dict[str, Any]:
         result[scenario] = summary
     atomic_write_bytes(out / "curves.md", "\n".join(sections).encode())
     return result
+
+
+register_schema()
