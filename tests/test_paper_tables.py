@@ -93,6 +93,47 @@ def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
     assert not any(cells[k].kind == "train" and cells[k].meta["preset"] in ("wo_llm",) for k in t4)
 
 
+def test_small_plan_env_sensitivity_reuses_table1_runs_and_trains_over_the_grid(tmp_path):
+    cfg = config(tmp_path)
+    cfg["budget"] = "small"
+    plan.validate(cfg)
+    cells, tables = plan.make_plan(cfg)
+    entries = tables["envsens"]
+    grid = cfg["budgets"]["small"]["envsens"]["grid"]
+    assert grid == {"lanes_count": [2, 3, 4], "vehicles_density": [2, 3]}
+    methods = ["gapl", "ppo", "idm_mobil", "rollout", "gapl_grid", "ppo_grid"]
+    assert [e["method"] for e in entries] == [m for m in methods for _ in range(6)]
+    assert [e["cell"] for e in entries[:6]] == [{"lanes_count": lanes, "vehicles_density": d} for lanes in (2, 3, 4)
+                                                 for d in (2, 3)]
+    t1 = {e["method"]: e for e in tables["table1"] if e["scenario"] == "highway"}
+    art = next(c for c in cells.values() if c.kind == "artifact" and c.meta["scenario"] == "highway"
+               and c.meta["samples"] == 2400 and c.meta["horizon"] == 10 and not c.config["env"]["grid"])
+    for e in entries:
+        assert len(e["evals"]) == 1  # one seed in this budget
+        ev = cells[e["evals"][0]]
+        assert ev.config["env_shift"] is True and ev.config["env"]["knobs"] == e["cell"]
+        assert ev.config["episodes"] == 2 and ev.key.startswith("eval/highway/envsens/")
+        if e["method"] in ("gapl", "ppo"):  # Table 1's seed-0 runs, trained at the tables' configuration
+            assert e["trains"] == t1[e["method"]]["trains"][:1] and ev.deps == tuple(e["trains"])
+        elif e["method"] == "rollout":  # Table 1's grounder
+            assert ev.deps == (art.key,) and ev.config["grounder"] == art.meta["grounder"]
+        elif e["method"] == "idm_mobil":
+            assert ev.deps == ()
+        else:  # trained over the grid, with a warm-up and grounder drawn over it
+            run = cells[e["trains"][0]]
+            assert run.config["env"]["grid"] == grid and run.meta["preset"] == {"gapl_grid": "gapl",
+                                                                                "ppo_grid": "wo_distiller"}[e["method"]]
+            grid_art = cells[run.deps[0]]
+            assert grid_art.config["env"]["grid"] == grid and grid_art.config["warmup"]["out"] != art.config["warmup"]["out"]
+            assert "seed_chunks_from" not in grid_art.meta  # its episodes are drawn over the grid: no smaller set to reuse
+            assert art.key not in grid_art.deps and ev.config["checkpoint"] == str(run.dir / "checkpoint.pt")
+    grid_runs = {k for e in entries for k in e["trains"]} - {k for e in tables["table1"] for k in e["trains"]}
+    assert len(grid_runs) == 2  # gapl and ppo over the grid, seed 0
+    # the sensitivity table alone: its 36 evaluations, the Table 1 runs and artifacts they need, two grid runs
+    keys = plan.needed(cells, tables, ["envsens"])
+    assert sum(cells[k].kind == "eval" for k in keys) == 36 and sum(cells[k].kind == "train" for k in keys) == 4
+
+
 @pytest.mark.parametrize("override,match", [
     ("budget=huge", "budget='huge' is not allowed; allowed values: ['tiny', 'small', 'paper']"),
     ("tables=[table1,table9]", "tables[]='table9' is not allowed"),
@@ -102,6 +143,10 @@ def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
     ("weight_configs.red=[0.5,0.5,0.5]", "must sum to 1"),
     ("~weight_configs.blue", "weight_configs lacks 'blue'"),
     ("+budgets.tiny.train_overrides.ppo.nope=1", "recipes/gapl_ppo.py has no config field 'ppo.nope'"),
+    ("budgets.tiny.envsens.grid_methods=[rollout]", "budgets.tiny.envsens.grid_methods[]='rollout' is not allowed"),
+    ("budgets.tiny.envsens.scenario=merge", "budgets.tiny.envsens.scenario='merge' is not allowed"),
+    ("budgets.tiny.envsens.grid={lanes_count:[2,5]}", "budgets.tiny.envsens.grid: cell {'lanes_count': 5, "
+     "'vehicles_density': 2}: lanes_count=5 is not allowed"),
 ])
 def test_config_errors_before_any_work(tmp_path, override, match):
     res = subprocess.run(cli(tmp_path, override), cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -114,14 +159,16 @@ def test_dry_run_prints_the_plan_and_every_command_and_runs_nothing(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     lines = res.stdout.splitlines()
     assert lines[0].startswith("paper_tables budget=tiny tables=['table1', 'table2', 'table3', 'fig3', 'appf', "
-                               "'table4']: 10 cells, 10 to run (estimated ")
+                               "'table4', 'envsens']: 12 cells, 12 to run (estimated ")
     cells = [line for line in lines[1:] if line.startswith("  todo ")]
-    assert len(cells) == len(lines) - 1 == 10
+    assert len(cells) == len(lines) - 1 == 12
     kinds = [line.split()[1].split("/")[0] for line in cells]
     assert kinds == sorted(kinds, key=["artifact", "train", "eval", "score"].index)
     assert all("python recipes/" in line for line in cells)
     assert "warm-up and grounder stages only" in cells[0]
     assert any(" python recipes/shaped_return.py episodes=" in line for line in cells)
+    shifted = [line for line in cells if "/envsens/" in line.split()[1]]  # the sensitivity table: 2 cells, no training
+    assert len(shifted) == 2 and all("env_shift=true" in line and "planner=idm_mobil" in line for line in shifted)
     assert not (tmp_path / "runs").exists() and not (tmp_path / "art").exists() and not (tmp_path / "out").exists()
     # one table: only what it reads
     res = subprocess.run(cli(tmp_path, "dry_run=true", "tables=[table3]"), cwd=ROOT, capture_output=True, text=True,
@@ -311,6 +358,49 @@ def pt_fmt_p(p):
     return fmt_p(p)
 
 
+# per (method, cell): success and crash rate of seeds 0 and 1 (progress, speed: the cell's lanes count and 10 m/s)
+SENS_FAKE = {("gapl", 2): ((1.0, 0.0), (0.5, 0.5)), ("gapl", 4): ((0.5, 0.0), (0.0, 0.5)),
+             ("ppo_grid", 2): ((0.0, 1.0), (0.0, 1.0)), ("ppo_grid", 4): ((1.0, 0.0), (1.0, 0.0)),
+             ("idm_mobil", 2): ((0.5, 0.5), (0.5, 0.5)), ("idm_mobil", 4): ((0.25, 0.25), (0.75, 0.25))}
+
+
+def test_envsens_report_on_fake_results_known_means_stds_heatmap(tmp_path):
+    cfg = config(tmp_path, envsens={"scenario": "highway", "seeds": [0, 1], "eval_episodes": 1,
+                                    "methods": ["gapl", "idm_mobil"], "grid_methods": ["ppo"],
+                                    "grid": {"lanes_count": [2, 4], "vehicles_density": [3]}})
+    plan.validate(cfg)
+    cells, tables = plan.make_plan(cfg)
+    write_fake_results(cells, tables)
+    for e in tables["envsens"]:
+        lanes = e["cell"]["lanes_count"]
+        for seed, k in enumerate(e["evals"]):
+            success, crashed = SENS_FAKE[(e["method"], lanes)][seed]
+            res = {"per_seed": {str(seed): {"success": success, "crashed": crashed, "progress": 100.0 * lanes + seed,
+                                            "mean_speed": 10.0}}}
+            (cells[k].dir / "result.json").write_text(json.dumps({"wall_s": 1.0, "result": res}))
+    info = {"command": "python recipes/paper_tables.py budget=tiny", "date": "2026-01-01T00:00:00", "wall_s": 1.0,
+            "ran": 0, "skipped": len(cells), "failed": {}, "cells_wall_s": 1.0 * len(cells)}
+    results = report.write_report(cfg, cells, tables, list(plan.TABLES), info, Path(cfg["out"]))
+    sens = results["tables"]["envsens"]
+    assert sens["methods"] == ["gapl", "idm_mobil", "ppo_grid"]
+    assert [c["lanes_count"] for c in sens["cells"]] == [2, 4]
+    g2 = sens["stats"]["gapl"]["lanes 2, density 3"]
+    assert g2["success"]["mean"] == pytest.approx(0.75) and g2["success"]["std"] == pytest.approx(stats.tstd([1, 0.5]))
+    assert g2["cr"]["mean"] == pytest.approx(0.25) and g2["progress"]["mean"] == pytest.approx(200.5)
+    half = stats.t.ppf(0.975, 1) * stats.tstd([1, 0.5]) / math.sqrt(2)
+    assert g2["success"]["ci95"] == pytest.approx([0.75 - half, 0.75 + half])
+    assert sens["stats"]["ppo_grid"]["lanes 4, density 3"]["success"]["mean"] == pytest.approx(1.0)
+    assert sens["stats"]["ppo_grid"]["lanes 4, density 3"]["success"]["std"] == pytest.approx(0.0)
+    assert sens["train_env"]["ppo_grid"]["grid"] == {"lanes_count": [2, 4], "vehicles_density": [3]}
+    assert sens["train_env"]["gapl"] == {"vehicles_count": 5, "knobs": {}} and sens["train_env"]["idm_mobil"] is None
+    md = (Path(cfg["out"]) / "tables.md").read_text()
+    assert "## Environment sensitivity" in md
+    assert "| GAPL | 75.0 ± 35.4 | 25.0 ± 35.4 |" in md  # success [%] per cell
+    assert "| PPO (trained over the grid) | 0.0 ± 0.0 | 100.0 ± 0.0 |" in md
+    assert "over the grid {'lanes_count': [2, 4], 'vehicles_density': [3]}" in md
+    assert "env_sensitivity.png" in results["plots"] and (Path(cfg["out"]) / "env_sensitivity.png").stat().st_size > 1000
+
+
 def test_report_says_what_is_missing(tmp_path):
     cfg = config(tmp_path)
     cells, tables = plan.make_plan(cfg)
@@ -339,8 +429,13 @@ def test_tiny_budget_end_to_end_then_resume_skips_finished_cells(tmp_path):
     out = tmp_path / "out"
     md = (out / "tables.md").read_text()
     results = json.loads((out / "results.json").read_text())
-    assert set(results["tables"]) == {"table1", "table2", "table3", "fig3", "appf", "table4"}
-    assert results["run"]["ran"] == 10 and results["run"]["skipped"] == 0  # 7 jobs + 3 shaped-return scores
+    assert set(results["tables"]) == {"table1", "table2", "table3", "fig3", "appf", "table4", "envsens"}
+    sens = results["tables"]["envsens"]  # IDM/MOBIL on highway's lanes 2 and 4 (density 2), env_shift=true
+    assert sens["methods"] == ["idm_mobil"] and [c["lanes_count"] for c in sens["cells"]] == [2, 4]
+    assert all(sens["stats"]["idm_mobil"][c]["cr"]["n"] == 1 for c in ("lanes 2, density 2", "lanes 4, density 2"))
+    assert "env_sensitivity.png" in results["plots"] and (out / "env_sensitivity.png").stat().st_size > 1000
+    assert "| IDM/MOBIL |" in md and "lanes 4, density 2" in md
+    assert results["run"]["ran"] == 12 and results["run"]["skipped"] == 0  # 9 jobs + 3 shaped-return scores
     for row in ("| merge | CR [%] |", "|  | ADE [m] |", "|  | FDE [m] |", "|  | Reward (env return) |",
                 "| 0 | 0 | no grounder (preset wo_sim) |", "| 60 | 24000 | gapl |", "| merge | 10 |",
                 "| merge | blue (0.3, 0.6, 0.1) |", "| merge | World model (LLMCWM-like) |"):
@@ -364,7 +459,7 @@ def test_tiny_budget_end_to_end_then_resume_skips_finished_cells(tmp_path):
     res = subprocess.run(cli(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=300)
     second = time.time() - t0
     assert res.returncode == 0, res.stderr[-3000:]
-    assert "10 cells, 0 to run" in res.stdout and "0 cells run, 10 skipped" in res.stdout
+    assert "12 cells, 0 to run" in res.stdout and "0 cells run, 12 skipped" in res.stdout
     again = json.loads((out / "results.json").read_text())
     assert again["tables"]["table1"] == results["tables"]["table1"]
     assert second < first / 2, (first, second)

@@ -39,6 +39,18 @@ METHODS: dict[str, tuple[str, str]] = {
 }
 """Method name -> (planner of ``recipes/evaluate.py``, row label)."""
 
+GRID_TRAINED: dict[str, tuple[str, str]] = {
+    "gapl_grid": ("gapl", "GAPL (trained over the grid)"),
+    "ppo_grid": ("ppo", "PPO (trained over the grid)"),
+}
+"""Rows of the paper-tables version (``recipes/paper_tables.py tables=[envsens]``): GAPL and plain PPO trained
+with ``env.grid`` (a cell drawn per episode, warm-up and grounder over the same grid), evaluated on each cell."""
+
+
+def method_label(method: str) -> str:
+    """The row label of a method of :data:`METHODS` or :data:`GRID_TRAINED` (else the name itself)."""
+    return {**METHODS, **GRID_TRAINED}.get(method, (method, method))[1]
+
 METRICS: tuple[tuple[str, str, str, float], ...] = (
     ("success", "success", "success [%]", 100.0),
     ("cr", "crashed", "CR [%]", 100.0),
@@ -163,10 +175,10 @@ def build_table(entries: Sequence[Mapping[str, Any]], cells: Sequence[Mapping[st
         train_env.setdefault(e["method"], e.get("train_env"))
     parts = []
     for metric, _, label, scale in METRICS:
-        rows = [[METHODS.get(m, (m, m))[1]] + [fmt_mean_std(stats[m].get(cell_label(c), {}).get(metric), 1, scale)
+        rows = [[method_label(m)] + [fmt_mean_std(stats[m].get(cell_label(c), {}).get(metric), 1, scale)
                                                for c in cells] for m in methods]
         parts.append(f"**{label}**\n\n" + markdown_table(["method"] + [cell_label(c) for c in cells], rows))
-    trained = "; ".join(f"{METHODS.get(m, (m, m))[1]}: {_env_text(train_env.get(m))}" for m in methods)
+    trained = "; ".join(f"{method_label(m)}: {_env_text(train_env.get(m))}" for m in methods)
     md = ("Mean ± std over seeds (a seed's value: the mean over its episodes), evaluated with env_shift=true on "
           f"each cell. Trained with: {trained}.\n\n" + "\n\n".join(parts))
     return md, {"cells": cells, "methods": methods, "stats": stats, "train_env": train_env}
@@ -185,7 +197,8 @@ def _env_text(env: Mapping[str, Any] | None) -> str:
         return "not trained"
     if "by_seed" in env:
         return "per seed " + json.dumps(env["by_seed"], sort_keys=True)
-    return f"N={env['vehicles_count']}, knobs={dict(env['knobs']) or 'the defaults'}"
+    text = f"N={env['vehicles_count']}, knobs={dict(env['knobs']) or 'the defaults'}"
+    return text + (f", over the grid {dict(env['grid'])}" if env.get("grid") else "")
 
 
 def plot_heatmap(data: Mapping[str, Any], path: str | Path) -> Path:
@@ -226,7 +239,7 @@ def plot_heatmap(data: Mapping[str, Any], path: str | Path) -> Path:
             ax.set_yticks(range(len(lanes)), [str(x) for x in lanes])
             ax.set_xlabel("vehicles density")
             ax.set_ylabel("lanes")
-            ax.set_title(f"{METHODS.get(m, (m, m))[1]}: {label}", fontsize=9)
+            ax.set_title(f"{method_label(m)}: {label}", fontsize=9)
             fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
     fig.tight_layout()
     path = Path(path)

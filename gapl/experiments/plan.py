@@ -7,8 +7,11 @@
   (one main-job run), ``eval`` (one planner on one evaluation seed), ``score`` (shaped return of an
   evaluation cell's episodes under a GAPL run's reward).
 * :class:`PlanBuilder` and :func:`make_plan`: every table's cells, one cell per distinct job (cells
-  shared by several tables are one cell); a larger warm-up of the same scenario and L starts from the
-  smaller one's episodes (episode ``e`` depends only on the seed and ``e``, so it is a prefix).
+  shared by several tables are one cell); a larger warm-up of the same scenario, L and env grid starts
+  from the smaller one's episodes (episode ``e`` depends only on the seed and ``e``, so it is a prefix).
+  The environment-sensitivity table (``envsens``, :meth:`PlanBuilder.env_sensitivity`) evaluates with
+  ``env_shift=true`` on each cell of a lanes x density grid, reusing Table 1's runs and grounder, plus
+  runs trained over the grid (``env.grid``).
 * :func:`needed` (the cells the selected tables read, dependencies first), :func:`check_existing`
   (refuse a cell directory made with another config), :func:`estimate` (the time model) and
   :func:`estimate_on_cluster` (the same cells on ``cluster.nodes`` machines).
@@ -35,7 +38,7 @@ from gapl.llm.evaluator import LLMConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = ROOT / "recipes" / "config"
-TABLES = ("table1", "table2", "table3", "fig3", "appf", "table4")
+TABLES = ("table1", "table2", "table3", "fig3", "appf", "table4", "envsens")
 """The tables and figures ``tables=`` selects from (``all``: every one)."""
 BUDGETS = ("tiny", "small", "paper")
 """The ``budget=`` values; each is a section of ``budgets`` in the YAML with every :data:`BUDGET_KEYS` key."""
@@ -43,7 +46,9 @@ TOP_KEYS = ("budget", "tables", "out", "runs", "artifacts", "workers", "retries"
             "report_only", "progress", "llm", "method_labels", "weight_configs", "case_study", "estimate", "budgets")
 BUDGET_KEYS = ("seeds", "sensitivity_seeds", "frames", "frames_per_batch", "num_envs", "eval_episodes",
                "eval_max_steps", "warmup_samples", "vehicles_count", "grounder", "train_overrides", "table1", "table2",
-               "table3", "fig3", "appf", "table4")
+               "table3", "fig3", "appf", "table4", "envsens")
+ENVSENS_KEYS = ("scenario", "seeds", "eval_episodes", "methods", "grid_methods", "grid")
+"""Keys of a budget's ``envsens`` section (the environment-sensitivity table, :func:`validate_envsens`)."""
 ESTIMATE_KEYS = ("train_frames_per_s", "warmup_samples_per_s", "env_steps_per_s", "episode_steps", "cell_start_s",
                  "grounder_s", "parallel_speedup", "score_steps_per_s")
 TRAINED = {"gapl": "gapl", "ppo": "wo_distiller"}
@@ -207,7 +212,40 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
         if s not in b["table1"]["scenarios"]:
             raise ConfigError(f"{p}.table4.scenarios[]={s!r} must be one of Table 1's scenarios "
                               f"{b['table1']['scenarios']} (Table 4 reads Table 1's evaluation records)")
+    validate_envsens(b, p)
     return b
+
+
+def validate_envsens(b: dict[str, Any], p: str) -> None:
+    """The budget ``p``'s ``envsens`` section: ``scenario`` (highway: the grid knobs exist there only),
+    ``seeds`` (training and evaluation seeds), ``eval_episodes`` per seed and cell, ``methods`` (trained
+    at the tables' configuration, or planners: :data:`gapl.experiments.env_sensitivity.METHODS`),
+    ``grid_methods`` (trained over ``grid``: keys of :data:`TRAINED`) and ``grid`` (the cells,
+    :class:`gapl.envs.grid.EnvGrid`)."""
+    from gapl.envs.grid import EnvGrid
+    from gapl.experiments.env_sensitivity import METHODS
+
+    e, q = b["envsens"], f"{p}.envsens"
+    check_keys(q, e, ENVSENS_KEYS)
+    missing = sorted(set(ENVSENS_KEYS) - set(e))
+    if missing:
+        raise ConfigError(f"{q} lacks {missing}; it sets {list(ENVSENS_KEYS)}")
+    check_choice(f"{q}.scenario", e["scenario"], ("highway",))
+    seeds = e["seeds"]
+    if not isinstance(seeds, list) or not seeds or len(set(seeds)) != len(seeds):
+        raise ConfigError(f"{q}.seeds={seeds!r} must be a non-empty list of distinct integers, e.g. [0]")
+    for s in seeds:
+        check_int(f"{q}.seeds[]", s, min_value=0)
+    check_int(f"{q}.eval_episodes", e["eval_episodes"], min_value=1)
+    for key, allowed in (("methods", METHODS), ("grid_methods", TRAINED)):
+        if not isinstance(e[key], list):
+            raise ConfigError(f"{q}.{key}={e[key]!r} must be a list of {list(allowed)}")
+        for m in e[key]:
+            check_choice(f"{q}.{key}[]", m, allowed)
+    if not e["methods"] and not e["grid_methods"]:
+        raise ConfigError(f"{q}.methods and {q}.grid_methods are both empty; allowed values: {list(METHODS)} "
+                          f"and {list(TRAINED)}")
+    EnvGrid.from_mapping(e["grid"], e["scenario"], vehicles_count=b["vehicles_count"], field=f"{q}.grid")
 
 
 def selected_tables(cfg: dict[str, Any]) -> list[str]:
@@ -268,6 +306,15 @@ def _wtag(w) -> str:
     return "wt" + "_".join(f"{x:g}" for x in w)
 
 
+def _gridtag(grid: dict[str, list] | None) -> str:
+    """``{"lanes_count": [2, 3, 4], "vehicles_density": [2, 3]}`` -> ``-gridl2.3.4d2.3`` (the grid part of an
+    artifact's and a training cell's name; ``""`` without a grid)."""
+    if not grid:
+        return ""
+    short = {"lanes_count": "l", "vehicles_density": "d"}
+    return "-grid" + "".join(short.get(k, k) + ".".join(f"{v:g}" for v in vals) for k, vals in grid.items())
+
+
 class PlanBuilder:
     """Builds the cells of every table, one cell per distinct job (cells are shared across tables)."""
 
@@ -283,13 +330,13 @@ class PlanBuilder:
 
     # ---------------------------------------------------------------- job configs
 
-    def _artifact_paths(self, scenario, samples, horizon) -> tuple[Path, Path]:
+    def _artifact_paths(self, scenario, samples, horizon, grid=None) -> tuple[Path, Path]:
         g = self.b["grounder"]
-        stem = f"{scenario}-n{self.n}-L{horizon}-w{samples}"
+        stem = f"{scenario}-n{self.n}-L{horizon}-w{samples}{_gridtag(grid)}"
         return self.art / "warmup" / stem, self.art / "grounder" / f"{stem}-e{g['max_epochs']}p{g['patience']}"
 
-    def _train_overrides(self, scenario, preset, seed, samples, horizon, weights, out) -> dict[str, Any]:
-        wu, gr = self._artifact_paths(scenario, samples, horizon)
+    def _train_overrides(self, scenario, preset, seed, samples, horizon, weights, out, grid=None) -> dict[str, Any]:
+        wu, gr = self._artifact_paths(scenario, samples, horizon, grid)
         b = self.b
         o = {"scenario": scenario, "preset": preset, "seed": seed, "out": str(out), "resume": True, "progress": False,
              "env.vehicles_count": self.n, "warmup.samples": samples, "warmup.horizon": horizon,
@@ -299,12 +346,16 @@ class PlanBuilder:
              "decision.w_llm": weights[0], "decision.w_gro": weights[1], "decision.w_env": weights[2],
              "ppo.num_envs": b["num_envs"], "ppo.total_frames": b["frames"],
              "ppo.frames_per_batch": b["frames_per_batch"], "eval.episodes": 1}
+        if grid:  # trained over a grid: the warm-up, grounder and training episodes drawn over it
+            o["env.grid"] = {k: list(v) for k, v in grid.items()}
         o.update(flatten(b["train_overrides"]))
         return o
 
-    def _eval_steps(self, scenario: str) -> int:
-        """Decision steps of one evaluation cell (for the time estimate)."""
-        return self.b["eval_episodes"] * min(self.est["episode_steps"][scenario], self.b["eval_max_steps"] or 10**9)
+    def _eval_steps(self, scenario: str, episodes: int | None = None) -> int:
+        """Decision steps of one evaluation cell of ``episodes`` episodes (default the budget's; for the time
+        estimate)."""
+        episodes = self.b["eval_episodes"] if episodes is None else episodes
+        return episodes * min(self.est["episode_steps"][scenario], self.b["eval_max_steps"] or 10**9)
 
     def _add(self, cell: Cell) -> Cell:
         old = self.cells.get(cell.key)
@@ -315,12 +366,13 @@ class PlanBuilder:
 
     # ---------------------------------------------------------------- cells
 
-    def artifact(self, scenario: str, samples: int, horizon: int) -> Cell:
-        wu, gr = self._artifact_paths(scenario, samples, horizon)
+    def artifact(self, scenario: str, samples: int, horizon: int, grid: dict | None = None) -> Cell:
+        wu, gr = self._artifact_paths(scenario, samples, horizon, grid)
         key = f"artifact/{wu.name}-e{self.b['grounder']['max_epochs']}p{self.b['grounder']['patience']}"
         if key in self.cells:
             return self.cells[key]
-        o = self._train_overrides(scenario, "gapl", 0, samples, horizon, self.default_w, self.runs / "artifacts")
+        o = self._train_overrides(scenario, "gapl", 0, samples, horizon, self.default_w, self.runs / "artifacts",
+                                  grid)
         o["warmup.workers"] = 2  # artifacts are built before most training cells: both cores
         rate = self.est["warmup_samples_per_s"][scenario] * 10.0 / horizon
         cell = Cell(key, "artifact", self.runs / "cells" / key, "gapl_ppo", o, compose("gapl_ppo", o),
@@ -330,56 +382,67 @@ class PlanBuilder:
         return self._add(cell)
 
     def train(self, scenario: str, preset: str, seed: int, samples: int | None = None, horizon: int | None = None,
-              weights: tuple[float, float, float] | None = None) -> Cell:
+              weights: tuple[float, float, float] | None = None, grid: dict | None = None) -> Cell:
+        """The training cell of ``preset`` (``grid``: trained over that env grid, with a warm-up and grounder
+        drawn over it)."""
         samples = self.b["warmup_samples"] if samples is None else samples
         horizon = self.cfg["horizon"] if horizon is None else horizon
         weights = tuple(weights or self.default_w)
         shapes = PRESETS[preset].shapes_reward  # plain PPO: no reward stages, the weights do not matter
-        name = f"{preset}-w{samples}-L{horizon}" + (f"-{_wtag(weights)}" if shapes else "")
+        name = f"{preset}-w{samples}-L{horizon}" + (f"-{_wtag(weights)}" if shapes else "") + _gridtag(grid)
         key = f"train/{scenario}/{name}-s{seed}"
         if key in self.cells:
             return self.cells[key]
-        art = self.artifact(scenario, samples, horizon)
+        art = self.artifact(scenario, samples, horizon, grid)
         out = self.runs / key
-        o = self._train_overrides(scenario, preset, seed, samples, horizon, weights, out)
+        o = self._train_overrides(scenario, preset, seed, samples, horizon, weights, out, grid)
         fps = self.est["train_frames_per_s"][scenario] * (1.0 if shapes else 1.2)
         cell = Cell(key, "train", out, "gapl_ppo", o, compose("gapl_ppo", o), deps=(art.key,),
                     meta={"scenario": scenario, "preset": preset, "seed": seed, "samples": samples,
-                          "horizon": horizon, "weights": list(weights), "name": name},
+                          "horizon": horizon, "weights": list(weights), "name": name,
+                          **({"grid": {k: list(v) for k, v in grid.items()}} if grid else {})},
                     estimate_s=self.est["cell_start_s"] + self.b["frames"] / fps)
         return self._add(cell)
 
-    def evaluation(self, scenario: str, planner: str, seed: int, train: Cell | None = None) -> Cell:
+    def evaluation(self, scenario: str, planner: str, seed: int, train: Cell | None = None,
+                   cell: dict[str, Any] | None = None, episodes: int | None = None) -> Cell:
+        """The evaluation cell of ``planner`` (``train``: its training cell) on ``seed``; ``cell``: on that env
+        grid cell's knobs with ``env_shift=true`` (the environment-sensitivity table), ``episodes`` per seed
+        (default the budget's ``eval_episodes``)."""
         from gapl.evaluation.planners import NEEDS_GROUNDER
 
         b = self.b
+        where = f"envsens/{_cell_dir(cell)}/" if cell is not None else ""
         if train is not None:
-            key = f"eval/{scenario}/{train.meta['name']}-s{seed}"
+            key = f"eval/{scenario}/{where}{train.meta['name']}-s{seed}"
             horizon = train.meta["horizon"]
         else:
-            key = f"eval/{scenario}/{planner}-s{seed}"
+            key = f"eval/{scenario}/{where}{planner}-s{seed}"
             horizon = self.cfg["horizon"]
         if key in self.cells:
             return self.cells[key]
-        art = self.artifact(scenario, b["warmup_samples"], self.cfg["horizon"])
+        grounder = str(self._artifact_paths(scenario, b["warmup_samples"], self.cfg["horizon"])[1] / "grounder.pt")
         out = self.runs / key
-        o = {"planner": planner, "scenario": scenario, "episodes": b["eval_episodes"], "seeds": [seed], "workers": 1,
-             "max_steps": b["eval_max_steps"], "grounder": art.meta["grounder"], "env.vehicles_count": self.n,
+        o = {"planner": planner, "scenario": scenario, "episodes": episodes or b["eval_episodes"], "seeds": [seed],
+             "workers": 1, "max_steps": b["eval_max_steps"], "grounder": grounder, "env.vehicles_count": self.n,
              "planner_options.horizon": horizon, "llm.model": self.cfg["llm"]["model"],
              "llm.cache_path": self.cfg["llm"]["cache_path"], "out": str(out), "progress": False}
+        if cell is not None:
+            o.update({"env.knobs": dict(cell), "env_shift": True})
         deps: tuple[str, ...] = ()
         if train is not None:
             o["checkpoint"] = str(train.dir / "checkpoint.pt")
             deps = (train.key,)
         elif planner in NEEDS_GROUNDER:
-            deps = (art.key,)
-        steps = self._eval_steps(scenario)
+            deps = (self.artifact(scenario, b["warmup_samples"], self.cfg["horizon"]).key,)
+        steps = self._eval_steps(scenario, o["episodes"])
         per_step = 1.0 / self.est["env_steps_per_s"][scenario]
         if planner == "rollout":
             per_step *= 1 + 3 * horizon  # top_k = 3 candidates simulated for L steps each
         cell = Cell(key, "eval", out, "evaluate", o, compose("evaluate", o), deps=deps,
                     meta={"scenario": scenario, "planner": planner, "seed": seed,
-                          "train": train.key if train is not None else None},
+                          "train": train.key if train is not None else None,
+                          **({"env_cell": dict(cell)} if cell is not None else {})},
                     estimate_s=self.est["cell_start_s"] + steps * per_step)
         return self._add(cell)
 
@@ -415,6 +478,43 @@ class PlanBuilder:
                 evals.append(self.evaluation(scenario, method, seed).key)
         return {"scenario": scenario, "evals": evals, "trains": trains}
 
+    def env_sensitivity(self) -> list[dict[str, Any]]:
+        """The environment-sensitivity table's entries (budget section ``envsens``), one per (method, grid cell):
+        ``{"scenario", "method", "cell", "evals", "trains"}``. ``methods`` trained at the tables' configuration
+        reuse the Table 1 / Table 2 training cells (``gapl``: preset gapl, ``ppo``: wo_distiller) and planners the
+        Table 1 grounder; ``grid_methods`` are trained over ``grid`` (method ``<name>_grid``, own warm-up and
+        grounder drawn over it). Every method is evaluated on every cell with ``env_shift=true``."""
+        from gapl.envs.grid import EnvGrid
+
+        e = self.b["envsens"]
+        scenario = e["scenario"]
+        cells = EnvGrid.from_mapping(e["grid"], scenario, vehicles_count=self.n).cells()
+        rows = [(m, None) for m in e["methods"]] + [(m, e["grid"]) for m in e["grid_methods"]]
+        entries = []
+        for method, grid in rows:
+            for cell in cells:
+                evals, trains = [], []
+                for seed in e["seeds"]:
+                    if method in TRAINED:
+                        t = self.train(scenario, TRAINED[method], seed, grid=grid)
+                        trains.append(t.key)
+                        planner = "gapl" if TRAINED[method] == "gapl" else "ppo"
+                        evals.append(self.evaluation(scenario, planner, seed, t, cell=cell,
+                                                     episodes=e["eval_episodes"]).key)
+                    else:
+                        evals.append(self.evaluation(scenario, method, seed, cell=cell,
+                                                     episodes=e["eval_episodes"]).key)
+                entries.append({"scenario": scenario, "method": method + ("_grid" if grid else ""), "cell": cell,
+                                "evals": evals, "trains": trains})
+        return entries
+
+
+def _cell_dir(cell: dict[str, Any]) -> str:
+    """An env grid cell's directory name (:func:`gapl.experiments.env_sensitivity.cell_dir`)."""
+    from gapl.experiments.env_sensitivity import cell_dir
+
+    return cell_dir(cell)
+
 
 def make_plan(cfg: dict[str, Any]) -> tuple[dict[str, Cell], dict[str, list[dict[str, Any]]]]:
     """All cells, and per table its entries (each: labels + the eval/train cells it reads)."""
@@ -442,6 +542,7 @@ def make_plan(cfg: dict[str, Any]) -> tuple[dict[str, Cell], dict[str, list[dict
                        "config": c, "weights": list(cfg["weight_configs"][c])}
                       for s in b["appf"]["scenarios"] for c in b["appf"]["configs"]]
     tables["table4"] = [e for e in tables["table1"] if e["scenario"] in b["table4"]["scenarios"]]
+    tables["envsens"] = pb.env_sensitivity()
     _chain_warmups(pb.cells)
     return pb.cells, tables
 
@@ -451,7 +552,8 @@ def _chain_warmups(cells: dict[str, Cell]) -> None:
     groups: dict[tuple, list[Cell]] = {}
     for c in cells.values():
         if c.kind == "artifact":
-            ident = (c.meta["scenario"], c.config["env"]["vehicles_count"], c.meta["horizon"])
+            ident = (c.meta["scenario"], c.config["env"]["vehicles_count"], c.meta["horizon"],
+                     json.dumps(c.config["env"].get("grid"), sort_keys=True))  # a grid's warm-up draws other cells
             groups.setdefault(ident, []).append(c)
     for group in groups.values():
         group.sort(key=lambda c: c.meta["samples"])

@@ -44,6 +44,14 @@ def budget_table(cfg: dict[str, Any]) -> str:
     for t, k in (("table1", "scenarios"), ("table1", "methods"), ("table2", "scenarios"), ("table3", "sizes"),
                  ("fig3", "scenarios"), ("fig3", "lengths"), ("appf", "scenarios"), ("table4", "scenarios")):
         rows.append([f"{t}.{k}", ", ".join(map(str, b[t][k])), ", ".join(map(str, p[t][k]))])
+    e, pe = b["envsens"], p["envsens"]
+    rows += [["envsens: seeds", len(e["seeds"]), len(pe["seeds"])],
+             ["envsens: evaluation episodes per seed and cell", e["eval_episodes"], pe["eval_episodes"]],
+             ["envsens: methods (trained at the tables' configuration)", ", ".join(e["methods"]) or "—",
+              ", ".join(pe["methods"]) or "—"],
+             ["envsens: methods trained over the grid", ", ".join(e["grid_methods"]) or "—",
+              ", ".join(pe["grid_methods"]) or "—"],
+             ["envsens: grid", _grid_text(e["grid"]), _grid_text(pe["grid"])]]
     if b["train_overrides"]:
         rows.append(["other training overrides", ", ".join(f"{k}={v}" for k, v in b["train_overrides"].items()), "—"])
     return markdown_table(["", f"this budget ({cfg['budget']})", "paper budget"], rows, ["l", "r", "r"])
@@ -121,6 +129,8 @@ def write_report(cfg, cells, tables, selected, run_info, out: Path) -> dict[str,
                    "psi's normalisation statistics still come from the Table 1 warm-up set, as in "
                    "`recipes/gapl_ppo.py`. The other sizes are the paper's scaled by this budget "
                    "(paper's size in the second column).", ""]
+        if t == "envsens":
+            md += [ENVSENS_NOTE, ""]
         if t == "table4":
             md += [f"Ours: {machine()}; LLM backend {backend}. Paper: {_paper_machine()}. `LLM prompts/step`: "
                    "prompts a planner evaluated per decision (the paper's \"calls\", cache hits included); "
@@ -145,6 +155,10 @@ def write_report(cfg, cells, tables, selected, run_info, out: Path) -> dict[str,
         plots += plot_appf_curves(cfg, cells, tables["appf"], out)
     if "table1" in results["tables"]:
         plots += plot_case_study(cfg, cells, tables["table1"], out)
+    if "envsens" in results["tables"]:
+        from gapl.experiments.env_sensitivity import plot_heatmap
+
+        plots.append(plot_heatmap(results["tables"]["envsens"], out / "env_sensitivity.png").name)
     results["plots"] = plots
     md += ["## Figures", ""] + [f"![{p}]({p})" for p in plots] + [""]
     md += ["## Cells", "", f"{len(cells)} cells in `{cfg['runs']}`; each directory holds `cell.json` (config, "
@@ -158,6 +172,19 @@ def write_report(cfg, cells, tables, selected, run_info, out: Path) -> dict[str,
     atomic_write_bytes(out / "tables.md", ("\n".join(md) + "\n").encode())
     atomic_write_json(out / "results.json", results)
     return results
+
+
+def _grid_text(grid: dict[str, list]) -> str:
+    """``lanes_count {2, 3, 4} x vehicles_density {2, 3}``."""
+    return " x ".join(f"{k} {{{', '.join(f'{v:g}' for v in vals)}}}" for k, vals in grid.items())
+
+
+ENVSENS_NOTE = (
+    "Each method evaluated with `env_shift=true` on every cell of the grid (`recipes/evaluate.py`, the same "
+    "episodes for every method in a cell). GAPL and PPO (plain, wo_distiller) are the Table 1 runs, trained at the "
+    "tables' configuration (highway-env's defaults, `docs/paper_tables.md`); the rollout planner uses the Table 1 "
+    "grounder; the rows trained over the grid are runs with `env.grid` (a cell drawn per episode from the env's "
+    "seed, warm-up and grounder drawn over the same grid). Heat map: `env_sensitivity.png`.")
 
 
 def _paper_machine() -> str:

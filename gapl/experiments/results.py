@@ -240,12 +240,34 @@ def build_table4(cfg, cells, entries):
     return markdown_table(header, rows, ["l", "l", *["r"] * 8]), data
 
 
+def build_envsens(cfg, cells, entries):
+    """The environment-sensitivity table (:func:`gapl.experiments.env_sensitivity.build_table`: one table per
+    metric, rows methods, columns grid cells): each entry's per-seed values from its evaluation cells, the
+    configuration a trained method was trained with from its training cells' ``env`` section."""
+    from gapl.envs.grid import env_section
+    from gapl.experiments.env_sensitivity import build_table
+
+    rows = []
+    for e in entries:
+        per_seed: dict[str, Any] = {}
+        for k in e["evals"]:
+            res = cells[k].result()
+            if res is not None:
+                per_seed.update(res["per_seed"])
+        trained = [env_section(cells[k].config["env"]) for k in e["trains"]]
+        rows.append({"method": e["method"], "cell": e["cell"], "per_seed": per_seed,
+                     "train_env": trained[0] if trained else None})
+    cell_order = list({json.dumps(e["cell"], sort_keys=True): e["cell"] for e in entries}.values())
+    return build_table(rows, cell_order, list(dict.fromkeys(e["method"] for e in entries)))
+
+
 # table -> builder(cfg, cells, entries) -> (markdown table, data for results.json)
 BUILDERS = {"table1": build_table1, "table2": build_table2, "table3": build_table3, "fig3": build_fig3,
-            "appf": build_appf, "table4": build_table4}
+            "appf": build_appf, "table4": build_table4, "envsens": build_envsens}
 TITLES = {"table1": "Table 1: comparison with baselines", "table2": "Table 2: ablations",
           "table3": "Table 3: warm-up size", "fig3": "Fig. 3: rollout length L", "appf": "Appendix F: weight schemes",
-          "table4": "Table 4: computational overhead"}
+          "table4": "Table 4: computational overhead",
+          "envsens": "Environment sensitivity: lanes count x vehicles density (Appendix A's grid)"}
 
 
 def paper_comparison(table1: dict[str, Any]) -> tuple[str, dict[str, Any]]:

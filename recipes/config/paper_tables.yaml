@@ -3,7 +3,7 @@
 # and writes <out>/tables.md, results.json and PNGs. Each finished cell is skipped on a rerun.
 # Budgets and what they shrink: docs/paper_tables.md.
 budget: small              # tiny | small | paper
-tables: all                # all, or a list of: table1 table2 table3 fig3 appf table4
+tables: all                # all, or a list of: table1 table2 table3 fig3 appf table4 envsens
 out: docs/results/${budget}
 runs: runs/paper/${budget} # one directory per cell (training run / evaluation)
 artifacts: artifacts/paper # warm-up data and grounders, one per (scenario, N, L, samples); shared by budgets
@@ -71,6 +71,8 @@ budgets:
     fig3: {scenarios: [merge], lengths: [10]}
     appf: {scenarios: [merge], configs: [blue]}
     table4: {scenarios: [merge]}
+    envsens: {scenario: highway, seeds: [0], eval_episodes: 1, methods: [idm_mobil], grid_methods: [],
+              grid: {lanes_count: [2, 4], vehicles_density: [2]}}   # 2 cells, no training: the table's code path
   small:                   # fits in 2 hours here (measured: docs/paper_tables.md)
     seeds: [0, 1]          # Tables 1, 2 (and 4)
     sensitivity_seeds: [0] # Table 3, Fig. 3, Appendix F: one seed (no std); [0, 1] adds ~14 min (estimate)
@@ -90,6 +92,10 @@ budgets:
     fig3: {scenarios: [highway], lengths: [8, 10, 12, 16]}   # Appendix A's L
     appf: {scenarios: [highway], configs: [red, green, yellow, blue]}
     table4: {scenarios: [roundabout, intersection]}
+    # environment sensitivity: 1 seed (no std), 2 episodes per cell; trained-at-one-configuration GAPL / PPO are
+    # Table 1's seed-0 runs, the grid-trained ones 2 more runs and a warm-up + grounder over the grid
+    envsens: {scenario: highway, seeds: [0], eval_episodes: 2, methods: [gapl, ppo, idm_mobil, rollout],
+              grid_methods: [gapl, ppo], grid: {lanes_count: [2, 3, 4], vehicles_density: [2, 3]}}
   paper:                   # Appendix A sizes; 729 cells, ~15 days wall here by the estimate
     seeds: [0, 1, 2, 3, 4]
     sensitivity_seeds: [0, 1, 2, 3, 4]
@@ -110,6 +116,8 @@ budgets:
     fig3: {scenarios: [highway, merge, roundabout, intersection], lengths: [8, 10, 12, 16]}  # Appendix A
     appf: {scenarios: [highway, merge, roundabout, intersection], configs: [red, green, yellow, blue]}
     table4: {scenarios: [roundabout, intersection]}
+    envsens: {scenario: highway, seeds: [0, 1, 2, 3, 4], eval_episodes: 20, methods: [gapl, ppo, idm_mobil, rollout],
+              grid_methods: [gapl, ppo], grid: {lanes_count: [2, 3, 4], vehicles_density: [2, 3]}}  # Appendix A grid
 
 hydra:
   run:
