@@ -53,7 +53,7 @@ estimate:
   grounder_s: 45
   parallel_speedup: 1.4    # wall-time gain of workers=2 over workers=1 (measured 1.27-1.47x, docs/paper_tables.md)
 budgets:
-  tiny:                    # tests: 1 scenario, 1 seed, 64 frames, 1 short episode per evaluation, 10 cells
+  tiny:                    # tests: 1 scenario (+2 highway envsens evaluations), 1 seed, 64 frames, 1 short episode per evaluation, 12 cells
     seeds: [0]
     sensitivity_seeds: [0] # Table 3, Fig. 3, Appendix F
     frames: 64
@@ -73,7 +73,7 @@ budgets:
     table4: {scenarios: [merge]}
     envsens: {scenario: highway, seeds: [0], eval_episodes: 1, methods: [idm_mobil], grid_methods: [],
               grid: {lanes_count: [2, 4], vehicles_density: [2]}}   # 2 cells, no training: the table's code path
-  small:                   # fits in 2 hours here (measured: docs/paper_tables.md)
+  small:                   # fits in 2 hours here (measured without envsens: docs/paper_tables.md; ~1.7 h with it by the estimate)
     seeds: [0, 1]          # Tables 1, 2 (and 4)
     sensitivity_seeds: [0] # Table 3, Fig. 3, Appendix F: one seed (no std); [0, 1] adds ~14 min (estimate)
     frames: 2048           # 8 PPO iterations of 256 frames (4096 frames: over 2 h here)
@@ -96,7 +96,7 @@ budgets:
     # Table 1's seed-0 runs, the grid-trained ones 2 more runs and a warm-up + grounder over the grid
     envsens: {scenario: highway, seeds: [0], eval_episodes: 2, methods: [gapl, ppo, idm_mobil, rollout],
               grid_methods: [gapl, ppo], grid: {lanes_count: [2, 3, 4], vehicles_density: [2, 3]}}
-  paper:                   # Appendix A sizes; 729 cells, ~15 days wall here by the estimate
+  paper:                   # Appendix A sizes; 920 cells, ~16 days wall here by the estimate
     seeds: [0, 1, 2, 3, 4]
     sensitivity_seeds: [0, 1, 2, 3, 4]
     frames: 200000
