@@ -100,3 +100,12 @@ def test_warmup_grid_errors_name_the_field():
     with pytest.raises(ConfigError, match=r"env\.grid.*highway"):
         WarmupConfig(scenario="merge", env={"grid": {"vehicles_density": [2, 3]}})
     assert WarmupConfig(scenario="highway").env_grid() is None
+
+
+def test_a_bad_grid_on_the_command_line_stops_before_any_work(tmp_path):
+    res = subprocess.run([sys.executable, str(ROOT / "recipes" / "gapl_ppo.py"), f"out={tmp_path / 'run'}",
+                          f"warmup.out={tmp_path / 'wu'}", "env.grid={lanes_count:[2,5]}"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert "env.grid: cell {'lanes_count': 5}: lanes_count=5 is not allowed; allowed values: [2, 3, 4]" in res.stderr
+    assert not (tmp_path / "run").exists() and not (tmp_path / "wu").exists()

@@ -15,7 +15,11 @@ Paper, Appendix A ("Environment Configuration"): lanes count {2, 3, 4} x vehicle
   seeded by the reset's seed, applies it through highway-env's ``configure`` before the reset and
   reports it in the info (:data:`GRID_INFO_KEYS`; in the TorchRL td through
   :func:`gapl.envs.make_env`). :func:`finished_episode_cells` reads the cells of the episodes that
-  ended in a collected batch.
+  ended in a collected batch. The main job trains over a grid with
+  ``python recipes/gapl_ppo.py env.grid='{lanes_count: [2, 3, 4], vehicles_density: [2, 3]}'``
+  (:class:`gapl.decision.config.EnvConfig`): its training envs, warm-up episodes (each episode's cell
+  from its reset seed, :func:`seeded_cell_index`) and final evaluation draw their cells from the grid,
+  and its history logs the cell of every finished episode.
 
 Example:
     >>> from gapl.envs import make_gym_env
