@@ -5,12 +5,12 @@ simulator rollouts (see ``gapl/effects/warmup.py``). Runs on ``workers`` process
 samples/s and ETA, checkpoints every finished episode, and resumes after a kill: rerun the same
 command. A damaged dataset (``meta.json`` or a file under ``data/``, found by its checksum) is
 rebuilt from the chunks, a damaged chunk is generated again; Ctrl-C (exit 130) and SIGTERM (exit
-143) stop the worker processes too. Errors print as ``error: ...`` with exit code 2.
+143) stop the worker processes too. Errors print as ``error: ...`` with exit code 2. The command line over
+:func:`gapl.effects.warmup.run` (fields: :class:`gapl.effects.warmup.WarmupConfig`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import warnings
@@ -18,27 +18,18 @@ import warnings
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from gapl.effects.warmup import run  # also registers the config schema (warmup_schema)
+
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 
 @hydra.main(version_base=None, config_path="config", config_name="warmup")
 def main(cfg: DictConfig) -> None:
-    from gapl.config import ConfigError, check_choice, check_keys
-    from gapl.effects.warmup import WarmupConfig, generate_warmup, load_warmup
+    from gapl.config import ConfigError
 
-    values = OmegaConf.to_container(cfg, resolve=True)
-    progress = values.pop("progress", True)
     try:
-        check_keys("warm-up config", values, [f.name for f in dataclasses.fields(WarmupConfig)])
-        check_choice("progress", progress, (True, False))
-        wcfg = WarmupConfig(**values)
-    except (ConfigError, TypeError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
-    try:
-        out = generate_warmup(wcfg, progress=bool(progress))
-        data, meta = load_warmup(out)
-    except ConfigError as err:  # a damaged dataset that could not be rebuilt, another writer's lock
+        out, meta = run(OmegaConf.to_container(cfg, resolve=True))
+    except (ConfigError, TypeError) as err:  # a bad value; a damaged dataset that could not be rebuilt; a lock
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:

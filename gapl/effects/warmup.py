@@ -52,6 +52,7 @@ import concurrent.futures as cf
 import hashlib
 import json
 import logging
+import dataclasses
 import math
 import multiprocessing as mp
 import os
@@ -61,6 +62,7 @@ import sys
 import threading
 import time
 import zipfile
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,7 +70,7 @@ from typing import Any
 import numpy as np
 
 from gapl.actions import N_ACTIONS
-from gapl.config import ConfigError, check_choice, check_float, check_int, check_keys
+from gapl.config import ConfigError, check_choice, check_config, check_keys, option
 from gapl.io import atomic_save_npz, atomic_write_json, package_versions, remove_stale_temps
 from gapl.locks import DirLock
 from gapl.effects.rollouts import RolloutConfig, simulate_effects
@@ -97,6 +99,12 @@ _PAPER_READING = {"behaviour": "random", "epsilon": 0.2, "common_seeds": False}
 """Options beyond the paper's warm-up recipe, at the values that reproduce it: left out of a
 dataset's identity there, so a ``meta.json`` without these fields matches the paper-reading config."""
 
+def _scenarios() -> tuple[str, ...]:
+    from gapl.envs import SCENARIOS
+
+    return tuple(SCENARIOS)
+
+
 _ENV_KNOBS = (
     "lanes_count", "vehicles_density", "simulation_frequency", "policy_frequency", "duration", "highway_base",
     "fast_sim",
@@ -105,37 +113,39 @@ _ENV_KNOBS = (
 
 @dataclass
 class WarmupConfig:
-    """Warm-up job settings (``recipes/config/warmup.yaml`` mirrors these)."""
+    """Warm-up job settings (``recipes/config/warmup.yaml`` composes their defaults, :data:`SCHEMA_NAME`);
+    checked on construction (the ranges of ``horizon``, ``num_rollouts``, ``gamma`` and ``speed_jitter`` are
+    :class:`gapl.effects.rollouts.RolloutConfig`'s; the scenario knobs: :func:`gapl.envs.scenario_config`)."""
 
-    scenario: str = "highway"
-    samples: int = 24_000  # (state, action) samples; states = ceil(samples / 5)
-    horizon: int = 10  # L, decision steps per rollout
-    num_rollouts: int = 1  # K, rollouts per (state, action)
-    gamma: float = 0.95  # reward discount inside a rollout
-    speed_jitter: float = 0.1  # other vehicles' desired-speed perturbation (relative)
-    vehicles_count: int = 10  # N, observed vehicles (ego included)
-    env: dict[str, Any] = field(default_factory=dict)  # further scenario knobs (lanes_count, ...); "grid": {knob: [values]}
-    workers: int = 2  # worker processes (1 = run in this process)
-    seed: int = 0
-    out: str = "artifacts/warmup/highway"
-    max_episode_steps: int = 200  # cap on decision steps per warm-up episode
-    behaviour: str = "random"  # who drives the warm-up episodes: WARMUP_BEHAVIOURS
-    epsilon: float = 0.2  # behaviour=mixed: chance of a uniform random action in the idm_mobil episodes
-    common_seeds: bool = False  # the 5 actions of a state share their rollouts' perturbation seeds (RolloutConfig)
+    scenario: str = option("highway", "highway | merge | roundabout | intersection", choices=_scenarios())
+    samples: int = option(24_000, "(state, action) samples, the paper's warm-up size; states = ceil(samples / 5)",
+                          min=1)
+    horizon: int = option(10, "L, decision steps per rollout (paper: 8, 10, 12, 16)", min=1, max=1000)
+    num_rollouts: int = option(1, "K, stochastic rollouts per (state, action); targets are their mean", min=1,
+                               max=1000)
+    gamma: float = option(0.95, "reward discount inside a rollout", min=0.0, max=1.0, min_inclusive=False)
+    speed_jitter: float = option(0.1, "other vehicles' desired speed re-drawn within +-speed_jitter (relative) per "
+                                 "rollout", min=0.0, max=0.5)
+    vehicles_count: int = option(10, "N, observed vehicles including the ego", min=2, max=50)
+    env: dict[str, Any] = option(default_factory=dict, doc="more scenario knobs: lanes_count (2,3,4), vehicles_density, "
+                                 "simulation_frequency, policy_frequency, duration, highway_base, fast_sim; "
+                                 "grid: {knob: [values]} (gapl.envs.grid.EnvGrid)")
+    workers: int = option(2, "worker processes (1: run in this process)", min=1, max=64)
+    seed: int = option(0, "episode seed base", min=0)
+    out: str = option("artifacts/warmup/highway", "the dataset's directory (recipes/warmup.py: "
+                      "artifacts/warmup/<scenario>)")
+    max_episode_steps: int = option(200, "cap on decision steps per warm-up episode", min=1)
+    behaviour: str = option("random", "random (the paper: uniform random actions) | mixed (every other episode "
+                            "IDM/MOBIL with epsilon random actions)", choices=WARMUP_BEHAVIOURS)
+    epsilon: float = option(0.2, "behaviour=mixed: random-action chance in the IDM/MOBIL episodes", min=0.0, max=1.0)
+    common_seeds: bool = option(False, "true: the 5 actions of a state share their rollouts' perturbation seeds "
+                                "(RolloutConfig)")
 
     def __post_init__(self):
-        from gapl.envs import SCENARIOS
+        check_config(self)
 
-        check_choice("scenario", self.scenario, SCENARIOS)
-        check_int("samples", self.samples, min_value=1)
-        check_int("workers", self.workers, min_value=1, max_value=64)
-        check_int("seed", self.seed, min_value=0)
-        check_int("vehicles_count", self.vehicles_count, min_value=2, max_value=50)
-        check_int("max_episode_steps", self.max_episode_steps, min_value=1)
-        check_choice("behaviour", self.behaviour, WARMUP_BEHAVIOURS)
-        check_float("epsilon", self.epsilon, min_value=0.0, max_value=1.0)
-        if not isinstance(self.out, str) or not self.out:
-            raise ConfigError(f"out={self.out!r} must be a non-empty path")
+    def check(self) -> None:
+        """The env knobs, the rollout settings and the grid (rules beyond one field's type and range)."""
         if not isinstance(self.env, dict):
             raise ConfigError(f"env={self.env!r} must be a mapping of scenario knobs {list(_ENV_KNOBS)}")
         check_keys("env", self.env, _ENV_KNOBS + ("grid",))
@@ -615,3 +625,32 @@ def load_warmup(out: str | os.PathLike):
                               f"{sorted(data.keys())}, not [{meta.get('states')}] and {sorted(DATA_KEYS)} as "
                               f"{out / 'meta.json'} says", "rerun the warm-up with the same settings to rebuild it")
     return data, meta
+
+
+# ------------------------------------------------------------------ the recipe (recipes/warmup.py)
+SCHEMA_NAME = "warmup_schema"
+"""Hydra ``ConfigStore`` name of ``recipes/warmup.py``'s defaults: :class:`WarmupConfig`'s fields and ``progress``
+(``recipes/config/warmup.yaml`` adds ``out: artifacts/warmup/${scenario}``)."""
+
+
+def run(values: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
+    """``recipes/warmup.py``: the warm-up dataset of ``values`` (the fields of :class:`WarmupConfig` and
+    ``progress``, the tqdm bar; missing keys: the defaults), made or reused by :func:`generate_warmup`.
+    Returns ``(its directory, its meta.json)``. Checked before any work (``ConfigError`` naming the field
+    and the allowed values)."""
+    values = dict(values)
+    progress = values.pop("progress", True)
+    check_keys("warm-up config", values, [f.name for f in dataclasses.fields(WarmupConfig)])
+    check_choice("progress", progress, (True, False))
+    out = generate_warmup(WarmupConfig(**values), progress=progress)
+    return out, load_warmup(out)[1]
+
+
+def register_schema() -> None:
+    """Register :data:`SCHEMA_NAME` in Hydra's ``ConfigStore``."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name=SCHEMA_NAME, node={**asdict(WarmupConfig()), "progress": True})
+
+
+register_schema()
