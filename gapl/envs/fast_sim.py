@@ -51,7 +51,7 @@ is the version it was checked against and :data:`SOURCE_HASHES` the SHA-256 of
 ``inspect.getsource`` of every function the fast paths replicate or rely on. :func:`check_version`
 runs before the first fast env is built and raises :class:`FastSimUnavailable` (a
 ``ConfigError``) naming the mismatch if the installed version or any of those sources differ:
-set ``fast_sim=False`` (recipes: ``env.knobs.fast_sim=false``, warm-up: ``env.fast_sim=false``)
+set ``fast_sim=False`` (recipes: ``+env.knobs.fast_sim=false``, warm-up: ``+env.fast_sim=false``)
 to run stock highway-env, or re-check this module against the new source and update the guard.
 """
 
