@@ -202,7 +202,7 @@ def check_version(installed: str | None = None, hashes: dict[str, str] | None = 
     if _checked and defaults:
         return
     installed = importlib.metadata.version("highway-env") if installed is None else installed
-    fix = ("set fast_sim=False (recipes: env.knobs.fast_sim=false; warm-up: env.fast_sim=false) to run stock "
+    fix = ("set fast_sim=False (recipes: +env.knobs.fast_sim=false; warm-up: +env.fast_sim=false) to run stock "
            "highway-env, or re-check gapl/envs/fast_sim.py against the new source and update CHECKED_VERSION and "
            "SOURCE_HASHES")
     if installed != CHECKED_VERSION:
