@@ -265,3 +265,31 @@ def test_cells_on_a_two_node_cluster_survive_a_killed_worker_and_equal_the_embed
     wa = torch.load(emb / train_dir.relative_to(clu) / "checkpoint.pt", weights_only=False)["actor"]
     wb = torch.load(train_dir / "checkpoint.pt", weights_only=False)["actor"]
     assert {k: v.shape for k, v in wa.items()} == {k: v.shape for k, v in wb.items()}
+
+
+def test_ctrl_c_cancels_the_cells_stops_ray_and_keeps_the_finished_ones(tmp_path):
+    """SIGINT to the job's process group (a terminal's Ctrl-C): exit 130 within seconds, the finished
+    artifact cell kept, and a rerun plans only the rest."""
+    proc = subprocess.Popen(cli(tmp_path, "progress=true"), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        started = tmp_path / "runs" / "train" / "merge" / "gapl-w60-L10-wt0.3_0.6_0.1-s0" / "worker.json"
+        deadline = time.time() + 300
+        while not started.exists():
+            assert proc.poll() is None and time.time() < deadline, proc.communicate()[1][-3000:]
+            time.sleep(0.2)
+        t0 = time.time()
+        os.killpg(proc.pid, signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 130 and time.time() - t0 < 60, err[-3000:]
+    assert "interrupted: " in out and "finished cells are kept" in out and "cells:" in err  # the bar
+    assert (tmp_path / "runs" / "cells" / "artifact" / "merge-n5-L10-w60-e2p10" / "result.json").exists()
+    assert not (started.parent / "result.json").exists()
+    res = subprocess.run(cli(tmp_path, "dry_run=true"), cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and ": 6 cells, 5 to run" in res.stdout.splitlines()[0], res.stdout[-2000:]
+    assert "  done artifact/merge-n5-L10-w60-e2p10" in res.stdout

@@ -20,10 +20,12 @@ import time
 import uuid
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from gapl.experiments.plan import Cell
 from gapl.io import atomic_write_bytes, atomic_write_json
+
+if TYPE_CHECKING:  # a cell's worker process imports this module before it sets its threads: no torch here
+    from gapl.experiments.plan import Cell
 
 
 def _init_cell_process(threads: int) -> None:
