@@ -12,31 +12,18 @@ another scenario or N, K = 0, a bad LLM config, ...).
 
 from __future__ import annotations
 
-import os
-import sys
-import warnings
-
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
+from gapl.cli import command_line, quiet_warnings, run_command
 from gapl.evaluation.advice_report import format_summary, run
 
-warnings.filterwarnings("ignore", category=DeprecationWarning)
-warnings.filterwarnings("ignore", category=FutureWarning)
+quiet_warnings()
 
 
 @hydra.main(version_base=None, config_path="config", config_name="advice_report")
 def main(cfg: DictConfig) -> None:
-    from gapl.config import ConfigError
-
-    os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
-    values = OmegaConf.to_container(cfg, resolve=True)
-    command = ("python recipes/advice_report.py " + " ".join(sys.argv[1:])).strip()
-    try:
-        reports = run(values, command)
-    except (ConfigError, FileNotFoundError, TypeError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+    values, reports = run_command(cfg, run, command_line("advice_report.py"))
     for r in reports:
         print(format_summary(r))
     print(f"wrote {values['doc']}, {values['figures']}/ and {values['out']}/")

@@ -7,28 +7,19 @@ training, evaluation summary (printed as JSON, written to ``<out>/summary.json``
 from __future__ import annotations
 
 import json
-import sys
-import warnings
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
+from gapl.cli import quiet_warnings, run_command
 from gapl.decision.train import run  # also registers the config schema (gapl.decision.config)
 
-warnings.filterwarnings("ignore", category=DeprecationWarning)
-warnings.filterwarnings("ignore", category=FutureWarning)
+quiet_warnings()
 
 
 @hydra.main(version_base=None, config_path="config", config_name="gapl_ppo")
 def main(cfg: DictConfig) -> None:
-    from gapl.config import ConfigError
-
-    values = OmegaConf.to_container(cfg, resolve=True)
-    try:
-        summary = run(values)
-    except (ConfigError, FileNotFoundError, TypeError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+    _, summary = run_command(cfg, run)
     print(json.dumps(summary, indent=1))
 
 

@@ -11,26 +11,18 @@ recipes/config/grounder_report.yaml).
 
 from __future__ import annotations
 
-import sys
-import warnings
-
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
+from gapl.cli import USER_ERRORS, command_line, quiet_warnings, run_command
 from gapl.grounder.report import run
 
-warnings.filterwarnings("ignore", category=DeprecationWarning)
+quiet_warnings()
 
 
 @hydra.main(version_base=None, config_path="config", config_name="grounder_report")
 def main(cfg: DictConfig) -> None:
-    values = OmegaConf.to_container(cfg, resolve=True)
-    command = "python recipes/grounder_report.py " + " ".join(sys.argv[1:])
-    try:
-        run(values, command.strip())
-    except (FileNotFoundError, ValueError, TypeError) as err:  # ConfigError is a ValueError
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+    values, _ = run_command(cfg, run, command_line("grounder_report.py"), errors=(*USER_ERRORS, ValueError))
     print(f"wrote {values['doc']} and {values['out']}/report.json")
 
 

@@ -14,28 +14,18 @@ The command line over :func:`gapl.evaluation.shaped_return.run` (config: recipes
 
 from __future__ import annotations
 
-import sys
-import warnings
-
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
+from gapl.cli import USER_ERRORS, quiet_warnings, run_command
 from gapl.evaluation.shaped_return import ReplayMismatch, format_summary, run
 
-warnings.filterwarnings("ignore", category=DeprecationWarning)
-warnings.filterwarnings("ignore", category=FutureWarning)
+quiet_warnings()
 
 
 @hydra.main(version_base=None, config_path="config", config_name="shaped_return")
 def main(cfg: DictConfig) -> None:
-    from gapl.config import ConfigError
-
-    values = OmegaConf.to_container(cfg, resolve=True)
-    try:
-        summary = run(values)
-    except (ConfigError, FileNotFoundError, TypeError, ValueError, ReplayMismatch) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+    _, summary = run_command(cfg, run, errors=(*USER_ERRORS, ValueError, ReplayMismatch))
     print(format_summary(summary))
 
 

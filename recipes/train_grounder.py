@@ -18,28 +18,20 @@ The command line over :func:`gapl.grounder.train.run` (config: recipes/config/gr
 from __future__ import annotations
 
 import json
-import sys
-import warnings
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
+from gapl.cli import USER_ERRORS, quiet_warnings, run_command
 from gapl.grounder.train import run
 
-warnings.filterwarnings("ignore", category=DeprecationWarning)
+quiet_warnings()
 
 
 @hydra.main(version_base=None, config_path="config", config_name="grounder")
 def main(cfg: DictConfig) -> None:
-    from gapl.config import ConfigError
-
-    values = OmegaConf.to_container(cfg, resolve=True)
-    try:
-        prov = run(values)
-    except (ConfigError, FileNotFoundError, ValueError, TypeError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+    values, prov = run_command(cfg, run, errors=(*USER_ERRORS, ValueError))
     m = prov["val_metrics"]
     print(json.dumps({k: {kk: round(vv, 4) for kk, vv in v.items()} for k, v in m.items()}))
     print(f"saved {Path(values['out']) / 'grounder.pt'} ({prov['epochs_run']} epochs, {prov['train_states']} train states)")

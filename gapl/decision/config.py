@@ -24,12 +24,11 @@ Example:
 from __future__ import annotations
 
 import dataclasses
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from gapl.config import ConfigError, check_config, from_mapping, option, to_mapping
+from gapl.config import ConfigError, check_config, from_mapping, interpolate, option, to_mapping
 from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM, PRESETS, CollectorConfig, Preset
 from gapl.decision.utility import DISTILLER_ALPHA, ENV_REWARD_NORMS, SHAPED_REWARD_WEIGHTS, UTILITY_BASELINES
 from gapl.effects.warmup import WarmupConfig
@@ -208,16 +207,7 @@ class TrainRunConfig:
         """The config with ``${key}`` / ``${section.key}`` in ``out``, ``warmup.out`` and ``grounder.out``
         replaced by the values (as Hydra's interpolation does)."""
         def sub(text: str) -> str:
-            def value(m: re.Match) -> str:
-                obj = self
-                try:
-                    for part in m.group(1).split("."):
-                        obj = getattr(obj, part)
-                except AttributeError:
-                    raise ConfigError(f"{text!r}: no config field {m.group(1)!r} to interpolate") from None
-                return str(obj)
-
-            return re.sub(r"\$\{([\w.]+)\}", value, text) if isinstance(text, str) else text
+            return interpolate(self, text)
 
         return dataclasses.replace(self, out=sub(self.out),
                                    warmup=dataclasses.replace(self.warmup, out=sub(self.warmup.out)),

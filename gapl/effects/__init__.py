@@ -6,13 +6,7 @@
 * :mod:`gapl.effects.warmup`     the warm-up dataset (states + rollout targets), parallel, resumable
 """
 
+from gapl._moved import forward_names
 
-def __getattr__(name: str):  # ``from gapl.effects import step_effects``: gapl.effects.functions' names on the package
-    import importlib
-
-    if name.startswith("__"):
-        raise AttributeError(name)
-    try:
-        return getattr(importlib.import_module("gapl.effects.functions"), name)
-    except AttributeError:
-        raise AttributeError(f"module 'gapl.effects' has no attribute {name!r}") from None
+# ``from gapl.effects import step_effects``: gapl.effects.functions' names on the package
+__getattr__ = forward_names(__name__, "gapl.effects.functions")

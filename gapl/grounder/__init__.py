@@ -7,13 +7,7 @@
 * :mod:`gapl.grounder.transform`  :class:`~gapl.grounder.transform.GrounderTransform` (o^GRO per step)
 """
 
+from gapl._moved import forward_names
 
-def __getattr__(name: str):  # ``from gapl.grounder import build_grounder`` (the names of the former flat module)
-    import importlib
-
-    if name.startswith("__"):
-        raise AttributeError(name)
-    try:
-        return getattr(importlib.import_module("gapl.grounder.model"), name)
-    except AttributeError:
-        raise AttributeError(f"module 'gapl.grounder' has no attribute {name!r}") from None
+# ``from gapl.grounder import build_grounder`` (the names of the former flat module)
+__getattr__ = forward_names(__name__, "gapl.grounder.model")
