@@ -33,9 +33,9 @@ def main() -> None:
     import torch
 
     from gapl.actions import ACTION_NAMES
-    from gapl.grounder.train import load_grounder, predict
     from gapl.decision.utility import psi
     from gapl.effects.warmup import WarmupConfig, generate_warmup, load_warmup
+    from gapl.grounder.train import load_grounder, predict
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="highway")

@@ -155,7 +155,7 @@ def bench_fast_sim(scenarios, steps, repeats):
     print("| scenario | stock steps/s | fast steps/s | fast / stock | goal |")
     print("|---|---|---|---|---|")
     for s, stock, fast, ratio, goal in rows:
-        print(f"| {s} | {stock:.1f} | {fast:.1f} | {ratio:.2f} | {'>= %.1f' % goal if goal else '-'} |")
+        print(f"| {s} | {stock:.1f} | {fast:.1f} | {ratio:.2f} | {f'>= {goal:.1f}' if goal else '-'} |")
 
 
 def main():

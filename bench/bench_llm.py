@@ -28,8 +28,8 @@ def run(scenario: str, steps: int, quantize, seed: int = 0):
     from gapl.envs import make_env
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
     from gapl.llm.prompt import render_online_data
-    from gapl.transforms import LLM_EFFECTS_KEY, LLMEffectTransform
     from gapl.llm.transform import SCENE_KEYS
+    from gapl.transforms import LLM_EFFECTS_KEY, LLMEffectTransform
 
     cache = tempfile.mkdtemp()
     tr = LLMEffectTransform(scenario, LLMConfig(cache_path=f"{cache}/c.sqlite", quantize=quantize))

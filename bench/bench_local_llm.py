@@ -24,10 +24,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 def main():
     import numpy as np
+    from test_llm_evaluator import scene_data
 
     from gapl.actions import ACTION_INDEX
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from test_llm_evaluator import scene_data
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", type=int, default=6)

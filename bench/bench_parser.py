@@ -71,8 +71,8 @@ def main() -> None:
     worst_default = 0.0
     for size in a.sizes:
         for name, text in classes(size).items():
-            d_best, d_med, _ = timed(lambda: parse_effects(text, max_chars=DEFAULT_MAX_ANSWER_CHARS), a.repeats)
-            s_best, s_med, outcome = timed(lambda: parse_effects(text), a.repeats)
+            d_best, d_med, _ = timed(lambda text=text: parse_effects(text, max_chars=DEFAULT_MAX_ANSWER_CHARS), a.repeats)
+            s_best, s_med, outcome = timed(lambda text=text: parse_effects(text), a.repeats)
             if len(text) >= 1_000_000:
                 worst_default = max(worst_default, d_med)
             print(f"| {name} | {len(text)} | {1e3 * d_best:.3f} ({1e3 * d_med:.3f}) | {1e3 * s_best:.1f} "
@@ -80,7 +80,7 @@ def main() -> None:
     print("\n| valid answer behind junk | size [chars] | no limit [ms] | outcome |\n|---|---|---|---|")
     for name, text in {"plain": VALID, "after 1 MB of '{'": "{" * 1_000_000 + VALID,
                        "after 100 KB of '<think>' prose": "<think>" + "word " * 20_000 + "</think>" + VALID}.items():
-        best, med, outcome = timed(lambda: parse_effects(text), a.repeats)
+        best, med, outcome = timed(lambda text=text: parse_effects(text), a.repeats)
         print(f"| {name} | {len(text)} | {1e3 * best:.2f} ({1e3 * med:.2f}) | {outcome} |")
     if worst_default:
         verdict = "under" if worst_default < 0.05 else "NOT under"

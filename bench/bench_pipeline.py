@@ -75,10 +75,10 @@ def train_fps(recipe, scenario: str, preset: str, kind: str, frames: int, tmp: P
 def main():
     import torch
 
+    from gapl.decision.policy import make_actor_critic
     from gapl.envs import FEATURES
     from gapl.grounder.model import GrounderConfig, build_grounder
     from gapl.grounder.train import save_grounder
-    from gapl.decision.policy import make_actor_critic
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenarios", nargs="+", default=["highway", "merge", "roundabout", "intersection"])

@@ -55,7 +55,7 @@ class DirLock:
     def path(self) -> Path:
         return self.directory / self.name
 
-    def acquire(self) -> "DirLock":
+    def acquire(self) -> DirLock:
         if self._fd is not None:
             return self
         self.directory.mkdir(parents=True, exist_ok=True)
@@ -88,7 +88,7 @@ class DirLock:
         finally:
             os.close(fd)  # closing the descriptor releases the flock
 
-    def __enter__(self) -> "DirLock":
+    def __enter__(self) -> DirLock:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:

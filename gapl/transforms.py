@@ -12,7 +12,6 @@ The keys they write are documented constants:
 """
 
 from gapl.decision.transforms import ENV_REWARD_KEY, U_GRO_KEY, U_LLM_KEY, DistillerTransform, ShapedRewardTransform
-
 from gapl.grounder.transform import GRO_EFFECTS_KEY, GrounderTransform
 from gapl.llm.transform import LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY, LLMEffectTransform
 

@@ -279,7 +279,10 @@ def annotate(step: int, info: dict[str, Any], action: int | None, used: dict[str
     grounder; None: no psi shown)."""
     used = used or {}
     llm, gro = used.get("llm"), used.get("grounder")
-    psi = (lambda t: None if t is None or psi_source is None else np.asarray(psi_source.psi(np.asarray(t))))
+
+    def psi(t):
+        return None if t is None or psi_source is None else np.asarray(psi_source.psi(np.asarray(t)))
+
     valid = bool(used.get("llm_valid", True))
     return StepAnnotation(step=step, speed=float(info.get("speed", 0.0)), action=action,
                           llm=None if llm is None else np.asarray(llm, dtype=np.float64),

@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from fake_openai import FakeOpenAI
-from gapl.evaluation import advice, advice_report
+
 from gapl.actions import ACTION_INDEX, N_ACTIONS
 from gapl.config import ConfigError
 from gapl.envs import FEATURES
+from gapl.evaluation import advice, advice_report
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -315,8 +315,8 @@ def test_greedy_planner_picks_the_argmax_psi_of_a_fixed_table():
 @pytest.mark.parametrize("source", ["grounder", "llm"])
 def test_greedy_and_rollout_top5_planners_on_a_live_env(tmp_path, source):
     from gapl.envs import make_gym_env
-    from gapl.llm.evaluator import LLMConfig
     from gapl.evaluation.planners import PlannerOptions, make_planner
+    from gapl.llm.evaluator import LLMConfig
 
     g = save_tiny_grounder(tmp_path / "g.pt", "highway", n=5)
     env = make_gym_env("highway", vehicles_count=5)

@@ -49,10 +49,10 @@ def _cycle_policy():
 def test_reward_stages_in_main_process_equal_the_in_env_stack(tmp_path):
     """multi_sync's split (env side in workers, distiller + shaped reward after collection) gives the
     single stack's rewards bit for bit, across episode ends, and the same Nor(r_env) statistics."""
-    from gapl.grounder.train import load_grounder
     from gapl.decision.pipeline import RewardStages, make_gapl_env_from_config
-    from gapl.transforms import ENV_REWARD_KEY, U_GRO_KEY, U_LLM_KEY
     from gapl.decision.utility import Distiller, RunningNorm
+    from gapl.grounder.train import load_grounder
+    from gapl.transforms import ENV_REWARD_KEY, U_GRO_KEY, U_LLM_KEY
 
     ckpt = _grounder(tmp_path)
     g, _ = load_grounder(ckpt)
@@ -85,10 +85,10 @@ def test_reward_stages_in_main_process_equal_the_in_env_stack(tmp_path):
 
 def test_multi_sync_batches_come_from_the_current_policy(tmp_path):
     """Frames per batch as asked, [num_envs, T] batches, and the weights of the update before each batch."""
-    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
     from gapl.decision.pipeline import CollectorConfig, TrainingCollection
     from gapl.decision.policy import make_actor_critic
     from gapl.decision.utility import Distiller, RunningNorm
+    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
 
     ckpt = _grounder(tmp_path)
     cfg = _cfg(kind="multi_sync", workers=2)
@@ -124,9 +124,9 @@ def test_multi_sync_batches_come_from_the_current_policy(tmp_path):
 
 
 def test_batched_cache_writes_keep_lookups_and_counters_exact(tmp_path):
+    from gapl.decision.pipeline import make_gapl_env
     from gapl.llm.cache import ResponseCache
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from gapl.decision.pipeline import make_gapl_env
 
     cache = ResponseCache(tmp_path / "c.sqlite")
     with cache.batched():

@@ -5,15 +5,22 @@ from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from gapl.config import ConfigError
+from gapl.decision.utility import Distiller, RunningNorm, distiller_loss, executed_utility, psi
 from gapl.envs import FEATURES, make_env
 from gapl.grounder.model import GrounderConfig, build_grounder
 from gapl.grounder.train import save_grounder
 from gapl.llm.evaluator import LLMConfig
 from gapl.transforms import (
-    ENV_REWARD_KEY, GRO_EFFECTS_KEY, LLM_EFFECTS_KEY, U_GRO_KEY, U_LLM_KEY, DistillerTransform, GrounderTransform,
-    LLMEffectTransform, ShapedRewardTransform,
+    ENV_REWARD_KEY,
+    GRO_EFFECTS_KEY,
+    LLM_EFFECTS_KEY,
+    U_GRO_KEY,
+    U_LLM_KEY,
+    DistillerTransform,
+    GrounderTransform,
+    LLMEffectTransform,
+    ShapedRewardTransform,
 )
-from gapl.decision.utility import Distiller, RunningNorm, distiller_loss, executed_utility, psi
 
 MEAN = torch.tensor([1.0, 0.0, 1.0, 0.0])
 STD = torch.tensor([1.0, 1.0, 2.0, 1.0])

@@ -6,9 +6,15 @@ import math
 import pytest
 
 from gapl.config import ConfigError, from_mapping
-from gapl.envs.grid import EnvGrid, PAPER_GRID
+from gapl.envs.grid import PAPER_GRID, EnvGrid
 from gapl.experiments.env_sensitivity import (
-    SensitivityConfig, build_table, cell_label, evaluation_configs, plot_heatmap, result_entry, run,
+    SensitivityConfig,
+    build_table,
+    cell_label,
+    evaluation_configs,
+    plot_heatmap,
+    result_entry,
+    run,
 )
 
 CELLS = EnvGrid.from_mapping({k: list(v) for k, v in PAPER_GRID.items()}, "highway").cells()

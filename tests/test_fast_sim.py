@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from gapl.config import ConfigError
-from gapl.envs import fast_sim, make_gym_env
 from gapl.effects.rollouts import RolloutConfig, clone_env, simulate_effects
+from gapl.envs import fast_sim, make_gym_env
 
 SCENARIOS = ("highway", "merge", "roundabout", "intersection")
 STEPS = {"highway": 200, "merge": 200, "roundabout": 150, "intersection": 100}  # a few CPU seconds each

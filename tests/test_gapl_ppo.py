@@ -70,14 +70,14 @@ def test_one_optimizer_step_updates_policy_and_distiller(tmp_path):
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
 
+    from gapl.decision.pipeline import make_gapl_env
+    from gapl.decision.policy import make_actor_critic
+    from gapl.decision.utility import Distiller, distiller_loss
     from gapl.envs import FEATURES
     from gapl.grounder.model import GrounderConfig, build_grounder
     from gapl.grounder.train import save_grounder
     from gapl.llm.evaluator import LLMConfig
-    from gapl.decision.pipeline import make_gapl_env
-    from gapl.decision.policy import make_actor_critic
     from gapl.transforms import GRO_EFFECTS_KEY, LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY
-    from gapl.decision.utility import Distiller, distiller_loss
 
     torch.manual_seed(0)
     g = build_grounder(GrounderConfig(n_vehicles=5, d_model=16, n_heads=2))

@@ -8,9 +8,16 @@ from torchrl.envs.utils import check_env_specs
 
 from gapl.config import ConfigError
 from gapl.envs import FEATURES, make_env
-from gapl.grounder.model import GrounderConfig, build_grounder, grounder_loss
+from gapl.grounder.model import GrounderConfig, build_grounder
 from gapl.grounder.train import (
-    TrainConfig, auroc, effect_metrics, evaluate_loss, load_grounder, save_grounder, split_by_episode, train_grounder,
+    TrainConfig,
+    auroc,
+    effect_metrics,
+    evaluate_loss,
+    load_grounder,
+    save_grounder,
+    split_by_episode,
+    train_grounder,
 )
 from gapl.transforms import GRO_EFFECTS_KEY, GrounderTransform
 

@@ -9,9 +9,9 @@ import torch
 
 from gapl.actions import N_ACTIONS
 from gapl.config import ConfigError
+from gapl.decision.utility import psi
 from gapl.grounder.model import GrounderConfig, build_grounder, grounder_loss, psi_standardized
 from gapl.grounder.train import TrainConfig, train_grounder
-from gapl.decision.utility import psi
 
 
 def test_psi_standardized_equals_psi_of_the_denormalised_effects():
@@ -126,8 +126,8 @@ def test_common_seeds_share_the_perturbation_across_actions(monkeypatch):
 def test_common_seeds_give_identical_rollouts_for_identical_actions():
     """With shared seeds, two requests of the same action from one state are the same rollout; the
     effect of each action is still a real perturbed rollout (not the unperturbed one)."""
-    from gapl.envs import make_gym_env
     from gapl.effects.rollouts import RolloutConfig, simulate_effects
+    from gapl.envs import make_gym_env
 
     env = make_gym_env("highway", vehicles_count=5)
     env.reset(seed=3)

@@ -132,9 +132,8 @@ def test_main_job_rejects_bad_curve_settings_before_work(stages, tmp_path):
 
 
 def test_curve_episodes_are_evaluate_py_seed_10000_and_no_training_seed():
-    from gapl.experiments.curves import CURVE_SEED, curve_env_seeds, training_env_seeds
-
     from gapl.evaluation import evaluate
+    from gapl.experiments.curves import CURVE_SEED, curve_env_seeds, training_env_seeds
 
     seeds = curve_env_seeds(16)
     assert seeds == [evaluate.episode_seeds(CURVE_SEED, i)[0] for i in range(16)]
@@ -157,10 +156,10 @@ def write_curve(path: Path, points: list[tuple[int, float, float, float, float]]
 
 
 def curves_cfg(tmp_path: Path, **extra):
-    from gapl.experiments.curves import validate
     from omegaconf import OmegaConf
 
     from gapl.config import load_recipe_config
+    from gapl.experiments.curves import validate
 
     raw = OmegaConf.to_container(load_recipe_config(ROOT / "recipes" / "config" / "learning_curves.yaml"))
     raw.pop("hydra")

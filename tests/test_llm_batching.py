@@ -7,12 +7,12 @@ import json
 
 import numpy as np
 import pytest
+from test_llm_evaluator import scene_data
 
 import gapl.llm.evaluator as evaluator_module
 from gapl.llm.backends import BATCH_PROMPTS_PARAM, _rule_based_answer, answers_batches, register_backends
 from gapl.llm.cache import ResponseCache
 from gapl.llm.evaluator import LLMBudgetExceeded, LLMConfig, LLMEffectEvaluator
-from test_llm_evaluator import scene_data
 
 # a batch with a repeated state: 7 distinct prompts out of 8 states
 STATES = [
@@ -222,7 +222,7 @@ def test_transport_error_of_a_batched_call_is_retried_and_counted_per_prompt(tmp
         effects, valid = ev.evaluate(d, 10)
         results[batch] = effects, valid, counters(ev)
         ev.close()
-    (e1, v1, c1), (e2, v2, c2) = results[False], results[True]
+    (e1, _, c1), (e2, v2, c2) = results[False], results[True]
     np.testing.assert_array_equal(e1, e2)
     assert v2.all() and c1 == c2
     assert (c2["transport_errors"], c2["calls"], c2["fallbacks"]) == (7, 14, 0)
@@ -232,9 +232,9 @@ def test_transform_batched_rows_and_effects(tmp_path):
     """The LLM stage over a batch of states: the batched evaluator writes the same tensors."""
     import torch
     from tensordict import TensorDict
+    from test_llm_prompt_parse import SCENE, highway_obs
 
     from gapl.llm.transform import LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY, LLMEffectTransform
-    from test_llm_prompt_parse import SCENE, highway_obs
 
     obs = torch.as_tensor(np.stack([highway_obs(rows) for rows in STATES]), dtype=torch.float32)
     td = TensorDict({"observation": obs, **{k: torch.as_tensor(np.stack([np.asarray(SCENE[k])] * len(STATES)))

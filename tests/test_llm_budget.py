@@ -3,16 +3,15 @@
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-
 from fake_openai import FakeOpenAI
+from test_llm_evaluator import scene_data
+
 from gapl.config import ConfigError
 from gapl.llm.evaluator import LLMBudget, LLMBudgetExceeded, LLMConfig, LLMEffectEvaluator
-from test_llm_evaluator import scene_data
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,16 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from fake_openai import FakeOpenAI
+from test_llm_prompt_parse import META, SCENE, highway_obs
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from fake_openai import FakeOpenAI
 from gapl.actions import ACTION_INDEX
 from gapl.config import ConfigError
 from gapl.llm.cache import ResponseCache
 from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator, LLMFailureRatioError
 from gapl.llm.prompt import render_online_data
-from test_llm_prompt_parse import META, SCENE, highway_obs
 
 L, C, R, F, S = (ACTION_INDEX[n] for n in ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER"))
 

@@ -9,8 +9,9 @@ pytestmark = pytest.mark.skipif(not AVAILABLE, reason=f"local LLM not installed:
 
 
 def test_local_smollm2_answers_valid_json_through_litellm(tmp_path):
-    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
     from test_llm_evaluator import scene_data
+
+    from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
 
     ev = LLMEffectEvaluator(LLMConfig(model="local/smollm2", n_samples=1, cache_path=str(tmp_path / "c.sqlite"),
                                       max_tokens=400))

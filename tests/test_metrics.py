@@ -7,7 +7,14 @@ import pytest
 
 from gapl.envs import SCENARIOS, make_gym_env, scenario_config
 from gapl.evaluation.metrics import (
-    EpisodeTracker, ade, collision_rate, energy_comfort, fde, reference_speed, route_reference, summarize,
+    EpisodeTracker,
+    ade,
+    collision_rate,
+    energy_comfort,
+    fde,
+    reference_speed,
+    route_reference,
+    summarize,
 )
 
 

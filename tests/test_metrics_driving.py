@@ -10,8 +10,18 @@ import pytest
 from gapl.actions import ACTION_INDEX
 from gapl.envs import make_gym_env
 from gapl.evaluation.metrics import (
-    EpisodeTracker, action_counts, action_entropy, action_histogram, driving_summary, episode_success,
-    format_histogram, goal_reached, modal_action, recompute_driving, route_reference, summarize,
+    EpisodeTracker,
+    action_counts,
+    action_entropy,
+    action_histogram,
+    driving_summary,
+    episode_success,
+    format_histogram,
+    goal_reached,
+    modal_action,
+    recompute_driving,
+    route_reference,
+    summarize,
 )
 from gapl.experiments.tables import best_baseline, wilson_interval
 

@@ -9,9 +9,9 @@ import torch
 from gapl.actions import ACTION_INDEX, N_ACTIONS
 from gapl.config import ConfigError
 from gapl.envs import FEATURES, SCENARIOS, make_gym_env
-from gapl.llm.evaluator import LLMConfig
 from gapl.evaluation.metrics import EpisodeTracker, route_reference
 from gapl.evaluation.planners import PLANNERS, PlannerOptions, make_planner
+from gapl.llm.evaluator import LLMConfig
 
 N = 5
 OPTIONS = PlannerOptions(horizon=2, num_rollouts=1, top_k=3)

@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from fake_openai import FakeOpenAI
+from fault_counts import count
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fake_openai import FakeOpenAI
-from fault_counts import count
 from gapl.actions import ACTION_NAMES, PAPER_ACTION_NAMES, action_index
 from gapl.config import ConfigError
 from gapl.decision import train as decision_train
@@ -153,11 +153,11 @@ def llm_answer(draw):
 
 @pytest.fixture(scope="module")
 def fuzz_env(tmp_path_factory):
+    from gapl.decision.pipeline import make_gapl_env
+    from gapl.decision.utility import Distiller
     from gapl.grounder.train import load_grounder
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from gapl.decision.pipeline import make_gapl_env
     from gapl.transforms import DistillerTransform
-    from gapl.decision.utility import Distiller
 
     llm = scripted_llm()
     ckpt = tiny_grounder_checkpoint(tmp_path_factory.mktemp("fuzz") / "g.pt")
@@ -283,9 +283,10 @@ def test_llm_cache_concurrent_writers_lose_nothing(tmp_path):
 def test_damaged_cache_database_is_rebuilt_by_the_evaluator(tmp_path, damage):
     """A real cache database cut in half or with zeroed pages (not just garbage bytes, which
     test_llm_evaluator covers): the evaluator starts, answers, and keeps the damaged file aside."""
+    from test_llm_evaluator import scene_data
+
     from gapl.llm.cache import ResponseCache
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
-    from test_llm_evaluator import scene_data
 
     path = tmp_path / "c.sqlite"
     cache = ResponseCache(path)
@@ -630,11 +631,11 @@ def test_hydra_rejects_unknown_keys_of_the_recipes():
 def first_ppo_batch(ckpt: Path, num_envs: int, seed: int = 0, frames: int = 12):
     from torchrl.collectors import Collector
 
-    from gapl.grounder.train import load_grounder
-    from gapl.llm.evaluator import LLMConfig
     from gapl.decision.pipeline import make_gapl_env
     from gapl.decision.policy import make_actor_critic
     from gapl.decision.utility import Distiller, RunningNorm
+    from gapl.grounder.train import load_grounder
+    from gapl.llm.evaluator import LLMConfig
 
     g, _ = load_grounder(ckpt)
     torch.manual_seed(seed)

@@ -24,12 +24,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from fault_counts import count
+
 from gapl.decision import train as decision_train
+from gapl.effects.warmup import WarmupConfig, WarmupDataError, chunk_path, generate_warmup, load_warmup
 from gapl.grounder import train as grounder_train
 from gapl.locks import DirLock, LockedError
-from gapl.effects.warmup import WarmupConfig, WarmupDataError, chunk_path, generate_warmup, load_warmup
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(scenario="merge", horizon=2, vehicles_count=5, max_episode_steps=4, seed=5, workers=1)

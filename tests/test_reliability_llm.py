@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from fake_openai import FakeOpenAI
 from fault_counts import count
+
 from gapl.config import ConfigError
 from gapl.evaluation import evaluate
 
@@ -49,8 +49,9 @@ def compose(recipe: str, *overrides: str) -> dict:
 
 
 def state(i: int = 0):
-    from gapl.llm.prompt import render_online_data
     from test_llm_prompt_parse import META, SCENE, highway_obs
+
+    from gapl.llm.prompt import render_online_data
 
     return render_online_data(highway_obs([(100, 4, 25, 0), (12.0 + 3 * i, 0, -1, 0)]), SCENE, META, horizon=10)
 

@@ -258,8 +258,8 @@ def _damage(path: Path, how: str) -> None:
 @pytest.mark.parametrize("how", ["truncated", "garbage", "empty"])
 def test_damaged_checkpoint_is_named_with_what_to_do(recipe, run_copy, stages, tmp_path, how):
     from gapl.evaluation.planners import load_policy_checkpoint
-    from gapl.runs import DamagedFileError
     from gapl.evaluation.shaped_return import ShapedReturnScorer
+    from gapl.runs import DamagedFileError
 
     ckpt = run_copy / "checkpoint.pt"
     _damage(ckpt, how)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from gapl.config import ConfigError
-from gapl.envs import highway_core, make_env
 from gapl.effects.rollouts import RolloutConfig, simulate_effects
+from gapl.envs import highway_core, make_env
 
 
 def _snapshot(core):

@@ -13,8 +13,7 @@ import torch
 
 from gapl.config import ConfigError
 from gapl.envs import FEATURES, make_gym_env
-from gapl.evaluation import evaluate
-from gapl.evaluation import shaped_return
+from gapl.evaluation import evaluate, shaped_return
 from gapl.evaluation.shaped_return import ReplayMismatch, ShapedReturnScorer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,9 +24,9 @@ SCENARIO = "merge"
 def save_run(root: Path, name: str, *, preset="gapl", weights=(0.3, 0.6, 0.1), alpha=0.9, baseline="actions",
              scenario=SCENARIO) -> Path:
     """A GAPL-run checkpoint as recipes/gapl_ppo.py writes it: config, distiller, Nor(r_env), a grounder."""
+    from gapl.decision.utility import Distiller, RunningNorm
     from gapl.grounder.model import GrounderConfig, build_grounder
     from gapl.grounder.train import save_grounder
-    from gapl.decision.utility import Distiller, RunningNorm
 
     torch.manual_seed(0)
     gdir = root / f"{name}-grounder"
@@ -90,8 +89,8 @@ def test_env_only_weights_give_the_env_return(runs, evaluated):
 
 def test_grounder_only_weights_give_the_summed_psi_of_the_executed_actions(runs, evaluated):
     """Known answer: (0, 1, 0), alpha = 1, no baseline: sum_t psi(o^GRO(s_t, a_t)), computed here without the stack."""
-    from gapl.grounder.train import load_grounder
     from gapl.decision.utility import psi
+    from gapl.grounder.train import load_grounder
 
     records, _ = evaluated
     state = torch.load(runs["gro_only"], weights_only=False)

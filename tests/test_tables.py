@@ -6,7 +6,14 @@ import pytest
 from scipy import stats
 
 from gapl.experiments.tables import (
-    PAPER, aggregate, best_baseline, confidence_interval, fmt_mean_std, fmt_p, markdown_table, welch,
+    PAPER,
+    aggregate,
+    best_baseline,
+    confidence_interval,
+    fmt_mean_std,
+    fmt_p,
+    markdown_table,
+    welch,
 )
 
 

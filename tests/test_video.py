@@ -5,8 +5,19 @@ import pytest
 
 from gapl.actions import ACTION_INDEX, N_ACTIONS
 from gapl.video import (
-    BACKGROUND, GROUNDER_COLOUR, HIGHLIGHT, LLM_COLOUR, PANEL_HEIGHT, PANEL_WIDTH, EpisodeRecorder, StepAnnotation,
-    bar_box, column_scales, enable_rendering, frame_size, render_panel,
+    BACKGROUND,
+    GROUNDER_COLOUR,
+    HIGHLIGHT,
+    LLM_COLOUR,
+    PANEL_HEIGHT,
+    PANEL_WIDTH,
+    EpisodeRecorder,
+    StepAnnotation,
+    bar_box,
+    column_scales,
+    enable_rendering,
+    frame_size,
+    render_panel,
 )
 
 # a fixed effect table: reward, crash, energy, comfort per action (LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER)

@@ -23,6 +23,7 @@ from typing import Any
 from gapl.config import option
 from gapl.decision.utility import DISTILLER_ALPHA, SHAPED_REWARD_WEIGHTS
 
+
 @dataclass(frozen=True)
 class Preset:
     """One row of the table above: which stages a preset runs and how it weighs the shaped reward.
@@ -130,14 +131,24 @@ def make_gapl_env(
     :data:`gapl.envs.grid.GRID_INFO_KEYS`); ``None``: every episode at ``env_knobs``.
     """
     from torchrl.envs import (
-        CatFrames, Compose, ParallelEnv, RewardSum, SerialEnv, StepCounter, TransformedEnv, UnsqueezeTransform,
+        CatFrames,
+        Compose,
+        ParallelEnv,
+        RewardSum,
+        SerialEnv,
+        StepCounter,
+        TransformedEnv,
+        UnsqueezeTransform,
     )
 
     from gapl.config import check_choice
-
     from gapl.envs import make_env
     from gapl.transforms import (
-        ENV_REWARD_KEY, DistillerTransform, GrounderTransform, LLMEffectTransform, ShapedRewardTransform,
+        ENV_REWARD_KEY,
+        DistillerTransform,
+        GrounderTransform,
+        LLMEffectTransform,
+        ShapedRewardTransform,
     )
 
     knobs = dict(vehicles_count=vehicles_count, **(env_knobs or {}))

@@ -43,8 +43,14 @@ def stage_grounder(cfg: dict | TrainRunConfig, data, meta) -> Path:
     from gapl.envs import FEATURES
     from gapl.grounder.model import GrounderConfig
     from gapl.grounder.train import (
-        GrounderFileError, effect_metrics, load_grounder, plot_training_curves, predict, save_grounder,
-        split_by_episode, train_grounder,
+        GrounderFileError,
+        effect_metrics,
+        load_grounder,
+        plot_training_curves,
+        predict,
+        save_grounder,
+        split_by_episode,
+        train_grounder,
     )
     from gapl.locks import DirLock
 
@@ -485,9 +491,9 @@ def evaluate_policy(cfg: TrainRunConfig, ckpt, actor, distiller, reward_norm, *,
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from gapl.llm.evaluator import LLMEffectEvaluator
-    from gapl.evaluation.metrics import driving_metrics, goal_reached, route_reference
     from gapl.decision.pipeline import make_gapl_env_from_config
+    from gapl.evaluation.metrics import driving_metrics, goal_reached, route_reference
+    from gapl.llm.evaluator import LLMEffectEvaluator
 
     evaluator = LLMEffectEvaluator(cfg.llm, budget=budget) if cfg.preset_spec.uses_llm else None
     env = make_gapl_env_from_config(cfg, ckpt, distiller, reward_norm, evaluator, num_envs=1, seed=seed,

@@ -49,10 +49,10 @@ step           [S] i64          decision step within the episode
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
 import hashlib
 import json
 import logging
-import dataclasses
 import math
 import multiprocessing as mp
 import os
@@ -63,7 +63,7 @@ import threading
 import time
 import zipfile
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -71,9 +71,9 @@ import numpy as np
 
 from gapl.actions import N_ACTIONS
 from gapl.config import ConfigError, check_choice, check_config, check_keys, option
+from gapl.effects.rollouts import RolloutConfig, simulate_effects
 from gapl.io import atomic_save_npz, atomic_write_json, package_versions, remove_stale_temps
 from gapl.locks import DirLock
-from gapl.effects.rollouts import RolloutConfig, simulate_effects
 
 log = logging.getLogger("gapl.effects.warmup")
 

@@ -126,7 +126,7 @@ def validate(cfg: AdviceReportConfig | Mapping[str, Any]) -> AdviceReportConfig:
     psi_stats = cfg.psi_stats
     for s in cfg.scenarios:
         tcfg = truth_config(cfg, s)
-        for label, path in grounders_for(cfg, s).items():
+        for path in grounders_for(cfg, s).values():
             check_grounder(path, s, tcfg.vehicles_count)
         if psi_stats not in ("auto", "truth"):
             check_grounder(psi_stats.replace("{scenario}", s), s, tcfg.vehicles_count)

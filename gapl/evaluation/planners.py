@@ -314,8 +314,8 @@ def load_policy_checkpoint(path: str | os.PathLike) -> tuple[Any, dict[str, Any]
     """
     from torchrl.data import Categorical
 
-    from gapl.envs import FEATURES
     from gapl.decision.policy import make_actor_critic
+    from gapl.envs import FEATURES
     from gapl.runs import EVAL_FIX, RunCheckpoint
 
     path = str(path)

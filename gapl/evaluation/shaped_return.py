@@ -95,10 +95,10 @@ class ShapedReturnScorer:
                  env: dict[str, Any] | None = None):
         import torch
 
-        from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
         from gapl.decision.pipeline import make_gapl_env_from_config
-        from gapl.runs import EVAL_FIX, RunCheckpoint
         from gapl.decision.utility import Distiller, RunningNorm
+        from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
+        from gapl.runs import EVAL_FIX, RunCheckpoint
 
         self.checkpoint = str(checkpoint)
         if not Path(self.checkpoint).is_file():

@@ -34,8 +34,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gapl.config import ConfigError, check_choice, check_config, check_int, check_keys, flatten_keys, \
-    from_mapping, option, to_mapping
+from gapl.config import (
+    ConfigError,
+    check_choice,
+    check_config,
+    check_int,
+    check_keys,
+    flatten_keys,
+    from_mapping,
+    option,
+    to_mapping,
+)
 from gapl.decision.pipeline import PRESETS
 
 # ------------------------------------------------------------------------------ evaluation episodes

@@ -34,8 +34,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gapl.experiments.plan import (check_existing, estimate, estimate_on_cluster, make_plan, needed, selected_tables,
-                                   validate)
+from gapl.experiments.plan import (
+    check_existing,
+    estimate,
+    estimate_on_cluster,
+    make_plan,
+    needed,
+    selected_tables,
+    validate,
+)
 from gapl.experiments.report import write_report
 from gapl.experiments.runner import execute
 

@@ -55,7 +55,7 @@ TRAINED = {"gapl": "gapl", "ppo": "wo_distiller"}
 """Table 1's trained methods -> their training preset (the other methods are planners, not trained)."""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _recipe_base(recipe: str):
     """``recipes/config/<recipe>.yaml`` as Hydra composes it without overrides, ``hydra:`` removed, struct
     mode on (unknown keys are errors); read once per process (every cell of a plan starts from it)."""

@@ -28,8 +28,9 @@ import re
 import socket
 import subprocess
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any
 
 from gapl.config import ConfigError, from_mapping, option
 
@@ -55,7 +56,7 @@ class ClusterConfig:
                                        min=1, max=4096)
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any] | None) -> "ClusterConfig":
+    def from_dict(cls, values: dict[str, Any] | None) -> ClusterConfig:
         """The checked config of the YAML's ``cluster`` section (missing keys: the defaults above)."""
         return from_mapping(cls, values or {}, prefix="cluster")
 

@@ -8,8 +8,16 @@ from typing import Any
 
 from gapl.evaluation.metrics import action_histogram, mean_std, modal_action, recompute_driving
 from gapl.experiments.plan import Cell
-from gapl.experiments.tables import (PAPER, aggregate, best_baseline, confidence_interval, fmt_mean_std, fmt_p,
-                                     markdown_table, welch)
+from gapl.experiments.tables import (
+    PAPER,
+    aggregate,
+    best_baseline,
+    confidence_interval,
+    fmt_mean_std,
+    fmt_p,
+    markdown_table,
+    welch,
+)
 
 # table metric -> (label, field of gapl.evaluation.metrics.EpisodeRecord, scale, lower is better; None: neither)
 METRICS = {"cr": ("CR [%]", "crashed", 100.0, True), "success": ("Success [%]", "success", 100.0, False),
@@ -133,7 +141,7 @@ def build_table1(cfg, cells, entries) -> tuple[str, dict[str, Any]]:
         stats = {m: entry_stats(cells, e, ALL_METRICS) for m, e in es.items()}
         best = best_baseline(stats, [m for m in methods if m != "gapl"], success_key="success")
         tests = {}
-        for metric, (label, fld, _scale, _low) in ALL_METRICS.items():
+        for metric, (label, _fld, _scale, _low) in ALL_METRICS.items():
             tests[metric] = welch(stats["gapl"][metric]["values"], stats[best][metric]["values"]) if best else \
                 {"p": None, "reason": "no baseline"}
             top = best_in_row(stats, metric)

@@ -19,8 +19,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gapl.config import ConfigError, check_choice, check_config, check_int, check_keys, from_mapping, interpolate, \
-    option, to_mapping
+from gapl.config import (
+    ConfigError,
+    check_choice,
+    check_config,
+    check_int,
+    check_keys,
+    from_mapping,
+    interpolate,
+    option,
+    to_mapping,
+)
 from gapl.envs import SCENARIOS
 from gapl.grounder.model import GrounderConfig
 from gapl.grounder.train import MODEL_FIELDS, TrainConfig, in_section, model_defaults
@@ -131,8 +140,14 @@ def run(cfg: GrounderReportConfig | Mapping[str, Any], command: str) -> dict[str
     from gapl.effects.warmup import load_warmup
     from gapl.envs import FEATURES
     from gapl.grounder.model import build_grounder
-    from gapl.grounder.train import effect_metrics, plot_training_curves, predict, save_grounder, split_by_episode, \
-        train_grounder
+    from gapl.grounder.train import (
+        effect_metrics,
+        plot_training_curves,
+        predict,
+        save_grounder,
+        split_by_episode,
+        train_grounder,
+    )
     from gapl.io import atomic_write_json
 
     cfg = validate(cfg)

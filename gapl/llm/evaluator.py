@@ -234,7 +234,7 @@ class LLMBudget:
         self._lock = threading.Lock()
 
     @classmethod
-    def from_config(cls, config: "LLMConfig", **spent: Any) -> "LLMBudget":
+    def from_config(cls, config: LLMConfig, **spent: Any) -> LLMBudget:
         return cls(config.max_calls, config.max_cost_usd, **spent)
 
     def exceeded(self) -> LLMBudgetExceeded | None:
@@ -257,7 +257,7 @@ class LLMBudget:
                 raise _BudgetReached(err)
             self.calls += 1
 
-    def reserve_many(self, k: int) -> tuple[int, "_BudgetReached | None"]:
+    def reserve_many(self, k: int) -> tuple[int, _BudgetReached | None]:
         """Count up to ``k`` calls about to be sent, in order, as :meth:`reserve` would one by one:
         ``(granted, None)`` when all ``k`` are granted, else ``(granted, refusal)`` with the
         :class:`_BudgetReached` of the first refused call."""
