@@ -109,3 +109,26 @@ def test_a_bad_grid_on_the_command_line_stops_before_any_work(tmp_path):
     assert res.returncode == 2, res.stderr[-2000:]
     assert "env.grid: cell {'lanes_count': 5}: lanes_count=5 is not allowed; allowed values: [2, 3, 4]" in res.stderr
     assert not (tmp_path / "run").exists() and not (tmp_path / "wu").exists()
+
+
+def test_llm_prompt_under_a_grid_converts_y_with_each_states_lanes_count():
+    """The LLM stage's prompt gives other vehicles' dy in metres with the range of the state's own cell: at a
+    reset every vehicle is on a lane centre, so each dy is a multiple of the 4 m lane width."""
+    from gapl.envs import make_env
+    from gapl.llm.transform import LLMEffectTransform
+
+    grid = {"lanes_count": [2, 4], "vehicles_density": [3]}
+    env = make_env("highway", vehicles_count=5, grid=grid)
+    stage = LLMEffectTransform("highway")  # the base knobs: highway-fast's 3 lanes
+    lanes_seen = set()
+    for seed in range(6):
+        td = env.reset(seed=seed)
+        lanes = int(td["grid_lanes_count"])
+        lanes_seen.add(lanes)
+        (data,) = stage.online_data(td)
+        assert data["road"]["lanes"] == lanes
+        assert stage.metadata_for(lanes)["features_range"]["y"] == [-4.0 * lanes, 4.0 * lanes]
+        dys = [v["dy"] for v in data["vehicles"]]
+        assert dys and all(abs(dy / 4.0 - round(dy / 4.0)) < 1e-3 for dy in dys), (lanes, dys)
+    assert lanes_seen == {2, 4}
+    env.close()

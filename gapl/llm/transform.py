@@ -35,7 +35,9 @@ class LLMEffectTransform(Transform):
     """LLM Effect Evaluator as a TorchRL transform (one structured prompt per env and step).
 
     Args:
-        scenario: the env's scenario; with ``env_knobs`` it gives the road metadata for the prompt.
+        scenario: the env's scenario; with ``env_knobs`` it gives the road metadata for the prompt. On a
+            grid env (:class:`gapl.envs.grid.GridEnvWrapper`: the td has ``grid_lanes_count``) each state's
+            metadata has that state's lanes count (the range that converts its ``y`` back to metres).
         llm: an :class:`gapl.llm.evaluator.LLMConfig` (default: the offline ``gapl-rules/v1``).
         horizon: rollout horizon L stated in the prompt.
         top_n: size of the candidate set (``llm_candidates``); 5 keeps every action.
@@ -61,25 +63,46 @@ class LLMEffectTransform(Transform):
                          out_keys=[LLM_EFFECTS_KEY, LLM_VALID_KEY, LLM_CANDIDATES_KEY])
         self.horizon = check_int("horizon", horizon, min_value=1)
         self.top_n = check_int("top_n", top_n, min_value=1, max_value=N_ACTIONS)
-        self.metadata = scenario_metadata(scenario, **(env_knobs or {}))
+        self.scenario, self.env_knobs = scenario, dict(env_knobs or {})
+        self.metadata = scenario_metadata(scenario, **self.env_knobs)
+        self._metadata_by_lanes = {self.metadata["lanes_count"]: self.metadata}
         self.evaluator = evaluator if evaluator is not None else LLMEffectEvaluator(llm or LLMConfig())
 
     @property
     def counters(self):
         return self.evaluator.counters
 
-    def _evaluate(self, td: TensorDictBase) -> TensorDictBase:
+    def metadata_for(self, lanes_count: int) -> dict[str, Any]:
+        """The prompt's road metadata with ``lanes_count`` lanes (a grid env's cell; cached per count)."""
+        from gapl.envs import scenario_metadata
+
+        lanes_count = int(lanes_count)
+        if lanes_count not in self._metadata_by_lanes:
+            self._metadata_by_lanes[lanes_count] = scenario_metadata(
+                self.scenario, **{**self.env_knobs, "lanes_count": lanes_count})
+        return self._metadata_by_lanes[lanes_count]
+
+    def online_data(self, td: TensorDictBase) -> list[dict[str, Any]]:
+        """The online data of every state in ``td`` (flattened batch order), as the prompts show them."""
         from gapl.llm.prompt import render_online_data
 
         obs = td.get(self.in_keys[0])
         batch = obs.shape[:-2]
         flat_obs = obs.reshape(-1, *obs.shape[-2:]).cpu().numpy()
         scene = {k: td.get(k).reshape(-1, *td.get(k).shape[len(batch):]).cpu().numpy() for k in SCENE_KEYS}
-        datas = [
-            render_online_data(flat_obs[i], {k: v[i] for k, v in scene.items()}, self.metadata, self.horizon,
-                               quantize=self.evaluator.config.quantize)
+        grid_lanes = td.get("grid_lanes_count", None)  # a grid env: the lanes count of each state's cell
+        grid_lanes = None if grid_lanes is None else grid_lanes.reshape(-1).tolist()
+        return [
+            render_online_data(flat_obs[i], {k: v[i] for k, v in scene.items()},
+                               self.metadata if grid_lanes is None else self.metadata_for(grid_lanes[i]),
+                               self.horizon, quantize=self.evaluator.config.quantize)
             for i in range(flat_obs.shape[0])
         ]
+
+    def _evaluate(self, td: TensorDictBase) -> TensorDictBase:
+        obs = td.get(self.in_keys[0])
+        batch = obs.shape[:-2]
+        datas = self.online_data(td)
         cache = self.evaluator.cache
         with cache.batched() if cache is not None else contextlib.nullcontext():  # one sqlite commit per call
             effects, valid = self.evaluator.evaluate(datas, self.horizon)
