@@ -1,6 +1,6 @@
 """Fingerprints of one tiny end-to-end run, read from the files it writes (not from its code).
 
-``tests/test_golden_run.py`` compares them with ``tests/data/golden_run.json``, recorded with the
+``tests/decision/test_golden_run.py`` compares them with ``tests/data/golden_run.json``, recorded with the
 code before the package layout of 2026-12 moved modules: the same seeds must give the same warm-up
 data, grounder weights, first PPO batches and final actor. The run uses ``collector.kind=single`` and ``OMP_NUM_THREADS=1``:
 with ``multi_sync`` the first batch is identical run to run but later ones depend on which worker

@@ -658,7 +658,7 @@ def first_ppo_batch(ckpt: Path, num_envs: int, seed: int = 0, frames: int = 12):
 def test_same_seed_gives_the_same_first_ppo_batch(tmp_path, num_envs):
     """Same seed and config: bit-identical first batch (observations, LLM and grounder effects,
     actions, log-probs, shaped rewards), also with 2 envs in a ParallelEnv. The warm-up dataset's
-    determinism (1 vs 2 workers, killed vs uninterrupted) is tested in tests/test_warmup.py."""
+    determinism (1 vs 2 workers, killed vs uninterrupted) is tested in tests/effects/test_warmup.py."""
     ckpt = tiny_grounder_checkpoint(tmp_path / "g.pt")
     a, b = first_ppo_batch(ckpt, num_envs), first_ppo_batch(ckpt, num_envs)
     keys = sorted(a.keys(True, True), key=str)

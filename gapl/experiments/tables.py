@@ -216,7 +216,7 @@ PAPER: dict[str, Any] = {
                                 "world_model": (967, 8.1), "gapl": (138, 1.0)}},
     # Appendix F: (w_llm, w_gro, w_env) as the paper reports them. This is the paper's data, so it is written
     # out here, not derived from the code; the code's default shaped-reward weights
-    # (gapl.decision.utility.SHAPED_REWARD_WEIGHTS) are the best entry, "blue" (tests/test_tables.py checks it).
+    # (gapl.decision.utility.SHAPED_REWARD_WEIGHTS) are the best entry, "blue" (tests/experiments/test_tables.py checks it).
     "appf": {"red": (0.3, 0.1, 0.6), "green": (0.5, 0.2, 0.3), "yellow": (0.2, 0.6, 0.2), "blue": (0.3, 0.6, 0.1)},
     "appf_best": "blue",
 }

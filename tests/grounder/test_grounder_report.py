@@ -12,7 +12,7 @@ from gapl.config import ConfigError
 from gapl.grounder import report
 from gapl.grounder.train import load_grounder
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = dict(scenario="merge", samples=50, horizon=2, vehicles_count=5, max_episode_steps=4, workers=1)
 
 

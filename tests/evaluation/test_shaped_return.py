@@ -16,7 +16,7 @@ from gapl.envs import FEATURES, make_gym_env
 from gapl.evaluation import evaluate, shaped_return
 from gapl.evaluation.shaped_return import ReplayMismatch, ShapedReturnScorer
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 N = 5
 SCENARIO = "merge"
 

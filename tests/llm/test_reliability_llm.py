@@ -30,7 +30,7 @@ from fault_counts import count
 from gapl.config import ConfigError
 from gapl.evaluation import evaluate
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 KEY = "sk-test-RELIABILITY-LLM-0123456789"
 @pytest.fixture
 def fake_key(monkeypatch):

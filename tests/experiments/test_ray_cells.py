@@ -28,7 +28,7 @@ from gapl.config import ConfigError
 from gapl.experiments import ray_cluster
 from gapl.experiments.ray_cluster import ClusterConfig, cluster_estimate
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RAY = str(Path(sys.executable).with_name("ray"))
 TINY_PLAN = ("budget=tiny", "tables=[table1]", "budgets.tiny.table1.methods=[gapl,idm_mobil]", "workers=2")
 """6 cells: the artifact, one GAPL training run, the evaluations of GAPL and IDM/MOBIL, their shaped-return scores."""

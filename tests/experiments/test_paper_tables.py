@@ -15,7 +15,7 @@ from scipy import stats
 from gapl.config import ConfigError
 from gapl.experiments import paper_tables, plan, report, runner
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def config(tmp_path, **budget_changes):

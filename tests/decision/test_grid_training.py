@@ -16,7 +16,7 @@ from gapl.effects import warmup as warmup_mod
 from gapl.effects.warmup import WarmupConfig, generate_warmup, load_warmup
 from gapl.envs.grid import PAPER_GRID, EnvGrid, seeded_cell_index
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 GRID = {k: list(v) for k, v in PAPER_GRID.items()}
 GRID_ARG = "env.grid={lanes_count:[2,3,4],vehicles_density:[2,3]}"
 TINY_WARMUP = dict(scenario="highway", horizon=2, vehicles_count=5, max_episode_steps=3, seed=3,

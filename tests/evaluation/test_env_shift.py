@@ -12,7 +12,7 @@ import pytest
 from gapl.config import ConfigError
 from gapl.envs.grid import check_env_match, env_spaces, space_mismatches
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SHIFT = ["+env.knobs.lanes_count=4", "+env.knobs.vehicles_density=3"]
 
 

@@ -276,7 +276,7 @@ def test_paper_tables_recompute_old_cells_and_show_na_where_they_cannot(tmp_path
 
     from gapl.experiments import plan, results
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     tmp = tmp_path
     cfg = OmegaConf.load(root / "recipes" / "config" / "paper_tables.yaml")
     cfg.pop("hydra")

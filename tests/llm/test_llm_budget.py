@@ -13,7 +13,7 @@ from test_llm_evaluator import scene_data
 from gapl.config import ConfigError
 from gapl.llm.evaluator import LLMBudget, LLMBudgetExceeded, LLMConfig, LLMEffectEvaluator
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def states(n):

@@ -19,7 +19,7 @@ import torch
 
 from gapl.config import ConfigError
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MAIN = ROOT / "recipes" / "gapl_ppo.py"
 CURVES = ROOT / "recipes" / "learning_curves.py"
 FPB = 8

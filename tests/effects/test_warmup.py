@@ -11,7 +11,7 @@ import pytest
 from gapl.config import ConfigError
 from gapl.effects.warmup import WarmupConfig, generate_warmup, load_warmup
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = dict(scenario="merge", horizon=2, vehicles_count=5, max_episode_steps=4, seed=7)
 
 

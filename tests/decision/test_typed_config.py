@@ -69,7 +69,7 @@ def test_describe_lists_every_field_with_its_doc():
 
 
 # ----------------------------------------------------------------------------- the main job's config
-ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]
 
 
 def _hydra_compose(*overrides):

@@ -20,7 +20,7 @@ from gapl.config import ConfigError
 from gapl.envs import FEATURES
 from gapl.evaluation import advice, advice_report
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 TINY = dict(scenario="highway", states=6, num_rollouts=1, horizon=2, per_episode=1, stride=2, vehicles_count=5)
 
