@@ -10,13 +10,15 @@ Simulation-based Effect Grounder            :mod:`gapl.effects` (rollouts o^SIM,
                                             :mod:`gapl.grounder` (model, training, transform)
 Effect-Aware Decision Maker                 :mod:`gapl.decision` (psi, distiller, shaped reward,
                                             policy, presets)
-Joint Training (PPO + distiller)            :mod:`gapl.decision` (pipeline, training loop)
-Experiments (Tables 1-3, Fig. 3, App. F)    :mod:`gapl.evaluation` (metrics, planners, advice
-                                            benchmark), :mod:`gapl.experiments` (tables, curves)
+Joint Training (PPO + distiller)            :mod:`gapl.decision` (typed config, pipeline, the training
+                                            loop :mod:`gapl.decision.train`)
+Experiments (Tables 1-3, Fig. 3, App. F,    :mod:`gapl.evaluation` (metrics, planners, evaluation runs,
+App. A environment grid)                    advice benchmark), :mod:`gapl.experiments` (the paper-tables
+                                            job on Ray, statistics, learning curves, env sensitivity)
 ==========================================  =====================================================
 
-All transforms in one import: :mod:`gapl.transforms`. Infrastructure: :mod:`gapl.config` (errors
-and checks), :mod:`gapl.io` (atomic files), :mod:`gapl.locks`, :mod:`gapl.runs` (a run's checkpoint),
+All transforms in one import: :mod:`gapl.transforms`. Infrastructure: :mod:`gapl.config` (typed
+configs, errors and checks), :mod:`gapl.cli` (the recipes' command-line wrapper), :mod:`gapl.io` (atomic files), :mod:`gapl.locks`, :mod:`gapl.runs` (a run's checkpoint),
 :mod:`gapl.loggers`, :mod:`gapl.video`. Old flat module paths still import (:mod:`gapl._moved`).
 """
 
