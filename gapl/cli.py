@@ -7,6 +7,7 @@ stderr with exit status 2, before or instead of any long work.
 
 from __future__ import annotations
 
+import os
 import sys
 import warnings
 from collections.abc import Callable
@@ -47,3 +48,22 @@ def run_command(cfg: Any, run: Callable[..., Any], *args: Any,
     except errors as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+
+
+def exit_after_interrupt(rc: int, message: str = "") -> None:
+    """End the process now with status ``rc`` after a Ctrl-C or SIGTERM that the library already handled.
+
+    Call it once the interrupt has propagated out of the library call, so its ``finally`` blocks ran
+    (worker processes stopped, directory locks released, files closed). ``message`` (if any) goes to
+    stderr, both streams are flushed, then ``os._exit(rc)`` skips the interpreter's normal shutdown.
+    That shutdown joins the manager thread of every ``concurrent.futures.ProcessPoolExecutor``
+    (``concurrent.futures.process._python_exit``) with no timeout. If a worker was terminated while it
+    wrote a result, that thread can block on a partial message for good and the interrupted job never
+    exits: the likely cause of a 2-worker warm-up that once did not exit within 30 s of SIGINT (one
+    in about 30 tries). Nothing is left to save at that point, so skipping the join loses nothing.
+    """
+    if message:
+        print(message, file=sys.stderr)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)

@@ -25,6 +25,7 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 @hydra.main(version_base=None, config_path="config", config_name="warmup")
 def main(cfg: DictConfig) -> None:
+    from gapl.cli import exit_after_interrupt
     from gapl.config import ConfigError
 
     try:
@@ -33,9 +34,12 @@ def main(cfg: DictConfig) -> None:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:
-        print("warm-up: interrupted; the finished episodes are kept, rerun the same command to resume",
-              file=sys.stderr)
-        sys.exit(130)
+        exit_after_interrupt(130, "warm-up: interrupted; the finished episodes are kept, rerun the same command to "
+                                  "resume")
+    except SystemExit as stop:  # SIGTERM while the pool runs (gapl.effects.warmup._exit_on_sigterm)
+        if stop.code != 143:
+            raise
+        exit_after_interrupt(143)  # its handler printed the message
     print(
         f"warm-up {meta['config']['scenario']}: {meta['states']} states x 5 actions = {meta['samples']} samples, "
         f"{meta['episodes']} episodes, {meta['seconds_this_run']} s this run -> {os.path.abspath(out)}"
