@@ -143,6 +143,11 @@ class PPOConfig:
             raise ConfigError(f"ppo.d_model={self.d_model} must be a multiple of 4 (the attention heads)")
 
 
+EVAL_BASELINES = ("idm_mobil", "random", "none")
+"""``eval.baseline``: the planners of :mod:`gapl.evaluation.planners` the main job's summary compares with
+(cheap ones: no LLM, no rollouts), or ``none``."""
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """``eval:`` the final evaluation, learning-curve points and videos."""
@@ -152,6 +157,8 @@ class EvalConfig:
                                "rows in <out>/curve.csv; a multiple of ppo.frames_per_batch; 0: final only", min=0)
     curve_episodes: int = option(8, "episodes per curve point, fixed env seeds "
                                  "(gapl.experiments.curves.curve_env_seeds)", min=1)
+    baseline: str = option("idm_mobil", "planner also evaluated on the same episodes (same env reset seeds), "
+                           "printed beside the policy in the summary; none: no baseline", choices=EVAL_BASELINES)
     video: bool = option(False, "MP4 + GIF of the saved policy in <out>/videos, effects panel beside the road")
     video_episodes: int = option(1, "eval.video=true: how many episodes get a video", min=1)
 

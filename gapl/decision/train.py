@@ -451,13 +451,61 @@ def _driving(episodes: list[dict]) -> dict:
     return driving_summary(episodes)
 
 
+EVAL_SEED_BASE = 10_000
+"""The final evaluation plays ``recipes/evaluate.py seeds=[EVAL_SEED_BASE + seed]``'s episodes."""
+
+
+def eval_episode_pairs(cfg: TrainRunConfig) -> list[tuple[int, int]]:
+    """``(seed, episode)`` pairs of the final evaluation (:func:`gapl.evaluation.evaluate.episode_seeds`):
+    episode ``i`` is ``recipes/evaluate.py seeds=[10_000 + seed]``'s episode ``i``, the same for the
+    policy and for ``eval.baseline``. Training never resets an env with these seeds (its envs are seeded
+    once per collector start, see ``docs/learning_curves.md``)."""
+    return [(EVAL_SEED_BASE + cfg.seed, i) for i in range(cfg.eval.episodes)]
+
+
 def stage_eval(cfg: TrainRunConfig, ckpt, actor, distiller, reward_norm, budget=None):
-    """The final evaluation: ``eval.episodes`` deterministic episodes of one env seeded with ``10_000 + seed``
-    (each episode continues that env's random stream)."""
+    """The final evaluation: ``eval.episodes`` deterministic episodes, each reset with its own env seed
+    (:func:`eval_episode_pairs`)."""
     if cfg.eval.episodes == 0:
         return [], None
-    return evaluate_policy(cfg, ckpt, actor, distiller, reward_norm, episodes=cfg.eval.episodes,
-                           seed=10_000 + cfg.seed, budget=budget)
+    from gapl.evaluation.evaluate import episode_seeds
+
+    env_seeds = [episode_seeds(s, i)[0] for s, i in eval_episode_pairs(cfg)]
+    return evaluate_policy(cfg, ckpt, actor, distiller, reward_norm, env_seeds=env_seeds, budget=budget)
+
+
+def stage_baseline(cfg: TrainRunConfig) -> list[dict]:
+    """``eval.baseline`` (IDM/MOBIL by default) on the final evaluation's episodes: the same env reset seeds
+    (:func:`eval_episode_pairs`), the same scenario knobs and grid; episode records as dicts
+    (:class:`gapl.evaluation.metrics.EpisodeRecord`). Empty for ``none`` or ``eval.episodes=0``."""
+    if cfg.eval.baseline == "none" or cfg.eval.episodes == 0:
+        return []
+    from gapl.envs import make_gym_env
+    from gapl.evaluation.evaluate import evaluate_planner
+    from gapl.evaluation.planners import make_planner
+
+    knobs = dict(cfg.env.knobs)
+    planner = make_planner(cfg.eval.baseline, scenario=cfg.scenario, vehicles_count=cfg.env.vehicles_count,
+                           env_knobs=knobs)
+    env = make_gym_env(cfg.scenario, vehicles_count=cfg.env.vehicles_count, grid=cfg.env.grid, **knobs)
+    try:
+        records = evaluate_planner(planner, cfg.scenario, eval_episode_pairs(cfg), env=env)
+    finally:
+        env.close()
+    return [r.to_json() for r in records]
+
+
+def baseline_summary(cfg: TrainRunConfig, records: list[dict]) -> dict | None:
+    """The summary's ``baseline`` block: the planner, its success and collision rates, env return and
+    :func:`gapl.evaluation.metrics.driving_summary` on the final evaluation's episodes (None without one)."""
+    if not records:
+        return None
+    n = len(records)
+    return {"planner": cfg.eval.baseline, "episodes": n, "env_seeds": [r["env_seed"] for r in records],
+            "success_rate": _driving(records)["success_rate"],
+            "collision_rate": sum(bool(r["crashed"]) for r in records) / n,
+            "return_env": sum(float(r["env_return"]) for r in records) / n,
+            "driving": _driving(records)}
 
 
 def curve_point(cfg: TrainRunConfig, ckpt, actor, distiller, reward_norm, batch: int, frames: int, budget=None) -> dict:
@@ -510,6 +558,7 @@ def evaluate_policy(cfg: TrainRunConfig, ckpt, actor, distiller, reward_norm, *,
             crashed = bool(last["crashed"].item())
             trajectory = torch.cat([td0["ego_position"].reshape(1, 2), td["next", "ego_position"].reshape(-1, 2)])
             episodes.append({
+                "env_seed": reset_kwargs.get("seed"), "start_position": trajectory[0].tolist(),
                 "steps": int(td.shape[0]), "crashed": crashed,
                 "return_shaped": float(last["episode_reward"].item()),
                 "return_env": float(last["gapl", "episode_env_reward"].item()) if ("gapl", "episode_env_reward")
@@ -621,6 +670,7 @@ def _run_locked(cfg: TrainRunConfig, out: Path, resume_state: dict | None) -> di
                                                                   budget=budget, logger=logger, stage_times=times)
         t = time.time()
         episodes, eval_llm = stage_eval(cfg, ckpt, actor, distiller, reward_norm, budget=budget)
+        baseline_records = stage_baseline(cfg)
         n = len(episodes)
         if n:
             logger.log({"eval_success_rate": _driving(episodes)["success_rate"],
@@ -650,6 +700,8 @@ def _run_locked(cfg: TrainRunConfig, out: Path, resume_state: dict | None) -> di
         "eval_driving": _driving(episodes) if n else None,
         "eval_return_env": sum(e["return_env"] for e in episodes) / n if n else None,
         "eval_return_shaped": sum(e["return_shaped"] for e in episodes) / n if n else None,
+        # eval.baseline (IDM/MOBIL) on the same episodes: the same env reset seeds
+        "baseline": baseline_summary(cfg, baseline_records),
         "llm_calls_per_step_train": train_llm["calls_per_step"] if train_llm else 0.0,
         "llm_cache_hit_rate_train": train_llm["cache_hit_rate"] if train_llm else None,
         "llm_fallbacks_train": train_llm["fallbacks"] if train_llm else None,
@@ -665,5 +717,27 @@ def _run_locked(cfg: TrainRunConfig, out: Path, resume_state: dict | None) -> di
     }
     with _writing(out / "summary.json"):
         atomic_write_json(out / "summary.json", {**summary, "episodes": episodes, "llm_train": train_llm,
-                                                 "llm_eval": eval_llm})
+                                                 "llm_eval": eval_llm, "baseline_episodes": baseline_records})
     return summary
+
+
+def format_comparison(summary: dict) -> str:
+    """The policy and ``eval.baseline`` side by side on the final evaluation's episodes (one line each):
+    success, collision rate, mean speed, env return and the most frequent actions. Empty without an evaluation."""
+    if not summary.get("eval_episodes"):
+        return ""
+    rows = [(f"policy ({summary['preset']})", summary["success_rate"], summary["collision_rate"],
+             summary["eval_driving"], summary["eval_return_env"])]
+    b = summary.get("baseline")
+    if b:
+        rows.append((b["planner"], b["success_rate"], b["collision_rate"], b["driving"], b["return_env"]))
+    width = max(len(r[0]) for r in rows)
+    lines = [f"{summary['scenario']}, {summary['eval_episodes']} evaluation episodes (the same env seeds for each row):"]
+    for name, success, cr, driving, ret in rows:
+        success_text = "n/a" if success is None else f"{100 * success:5.1f} %"
+        speed = driving["mean_speed"]["mean"]
+        speed_text = "n/a" if speed is None else f"{speed:5.2f} m/s"
+        lines.append(f"  {name:<{width}}  success {success_text}  CR {100 * cr:5.1f} %  "
+                     f"speed {speed_text}  env return {ret:6.2f}  "
+                     f"actions {driving['actions_text']}")
+    return "\n".join(lines)

@@ -42,11 +42,22 @@ def test_tiny_run_writes_summary_then_resumes(tmp_path):
 
 
 def test_plain_ppo_preset_runs(tmp_path):
-    res = subprocess.run(tiny(tmp_path, "preset=wo_distiller", "ppo.total_frames=32"), cwd=ROOT, capture_output=True,
-                         text=True, timeout=600)
+    from gapl.evaluation.evaluate import episode_seeds
+
+    res = subprocess.run(tiny(tmp_path, "preset=wo_distiller", "ppo.total_frames=32", "eval.episodes=2"), cwd=ROOT,
+                         capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["llm_backend"] is None and summary["llm_calls_per_step_train"] == 0.0
+    # IDM/MOBIL on the same episodes: recipes/evaluate.py seeds=[10000]'s env seeds, the same start states
+    seeds = [episode_seeds(10_000, i)[0] for i in range(2)]
+    assert [e["env_seed"] for e in summary["episodes"]] == seeds
+    base = summary["baseline"]
+    assert base["planner"] == "idm_mobil" and base["episodes"] == 2 and base["env_seeds"] == seeds
+    for mine, theirs in zip(summary["episodes"], summary["baseline_episodes"], strict=True):
+        assert mine["start_position"] == pytest.approx(theirs["trajectory"][0], abs=1e-4)
+    assert 0.0 <= base["success_rate"] <= 1.0 and base["driving"]["episodes"] == 2
+    assert "policy (wo_distiller)" in res.stdout and "idm_mobil" in res.stdout  # printed side by side
     # the checkpoint holds the actor's weights (recipes/evaluate.py loads them)
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     assert len(state["actor"]) > 0 and state["frames"] == 32
