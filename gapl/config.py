@@ -98,7 +98,8 @@ def check_keys(field: str, given: Mapping[str, Any], allowed: Iterable[str]) -> 
 RECIPE_SCHEMAS = {"gapl_ppo_schema": "gapl.decision.config", "evaluate_schema": "gapl.evaluation.evaluate",
                   "shaped_return_schema": "gapl.evaluation.shaped_return", "grounder_schema": "gapl.grounder.train",
                   "grounder_report_schema": "gapl.grounder.report", "advice_report_schema": "gapl.evaluation.advice_report",
-                  "learning_curves_schema": "gapl.experiments.curves", "warmup_schema": "gapl.effects.warmup"}
+                  "learning_curves_schema": "gapl.experiments.curves", "warmup_schema": "gapl.effects.warmup",
+                  "paper_tables_schema": "gapl.experiments.plan"}
 """Hydra ``ConfigStore`` schemas of the recipes' configs -> the module that registers it on import."""
 
 

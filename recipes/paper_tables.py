@@ -1,9 +1,12 @@
 """The paper's tables, regenerated: ``python recipes/paper_tables.py budget=small``.
 
-Config: ``recipes/config/paper_tables.yaml``; how to run and what each budget shrinks:
+Config: ``recipes/config/paper_tables.yaml`` (fields: :class:`gapl.experiments.plan.PaperTablesConfig`, the
+budgets' values :data:`gapl.experiments.plan.BUDGET_DEFAULTS`); how to run and what each budget shrinks:
 ``docs/paper_tables.md``. The command line over :func:`gapl.experiments.paper_tables.run` (the plan
 of cells: :mod:`gapl.experiments.plan`; cells as Ray tasks: :mod:`gapl.experiments.runner`; the
 report: :mod:`gapl.experiments.report`).
+
+    python recipes/paper_tables.py --cfg job                           # the composed config, every field
 
     python recipes/paper_tables.py budget=small dry_run=true           # the plan, every cell's command
     python recipes/paper_tables.py budget=small tables=[table1,table4] # only some tables
@@ -22,7 +25,7 @@ import warnings
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from gapl.experiments.paper_tables import run
+from gapl.experiments.paper_tables import run  # + its schema (gapl.experiments.plan.PaperTablesConfig)
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 warnings.filterwarnings("ignore", category=FutureWarning)
@@ -31,11 +34,12 @@ warnings.filterwarnings("ignore", category=FutureWarning)
 @hydra.main(version_base=None, config_path="config", config_name="paper_tables")
 def main(cfg: DictConfig) -> None:
     from gapl.config import ConfigError
+    from gapl.experiments.plan import PaperTablesConfig
 
-    values = OmegaConf.to_container(cfg, resolve=True)
     command = "python recipes/paper_tables.py" + "".join(f" {a}" for a in sys.argv[1:])
     try:
-        run(values, command)
+        typed = PaperTablesConfig.from_dict(OmegaConf.to_container(cfg, resolve=True))  # every field, before any work
+        run(typed, command)
     except (ConfigError, FileNotFoundError, TypeError) as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)

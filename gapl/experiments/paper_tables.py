@@ -1,6 +1,7 @@
 """The paper's tables, regenerated: :func:`run` (``python recipes/paper_tables.py budget=small``).
 
-Config: ``recipes/config/paper_tables.yaml``; how to run and what each budget shrinks:
+Config: :class:`gapl.experiments.plan.PaperTablesConfig` (composed by ``recipes/config/paper_tables.yaml``;
+the budgets' values: :data:`gapl.experiments.plan.BUDGET_DEFAULTS`); how to run and what each budget shrinks:
 ``docs/paper_tables.md``.
 
 The job is a plan of **cells** (:mod:`gapl.experiments.plan`), each one directory under ``runs``
@@ -35,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from gapl.experiments.plan import (
+    PaperTablesConfig,
     check_existing,
     estimate,
     estimate_on_cluster,
@@ -47,18 +49,21 @@ from gapl.experiments.report import write_report
 from gapl.experiments.runner import execute
 
 
-def run(cfg: dict[str, Any], command: str | None = None) -> dict[str, Any]:
+def run(cfg: PaperTablesConfig | dict[str, Any], command: str | None = None) -> dict[str, Any]:
     """Validate, plan, run the unfinished cells of the selected tables, write the report.
 
-    ``cfg`` is the resolved ``recipes/config/paper_tables.yaml``; ``command`` the command line the
-    report names. Bad config raises :class:`gapl.config.ConfigError` before any work; failed cells
-    raise RuntimeError after the report is written.
+    ``cfg`` is a :class:`~gapl.experiments.plan.PaperTablesConfig` or a plain dict of its fields (the
+    resolved config Hydra composes; missing keys: the defaults), checked by
+    :func:`~gapl.experiments.plan.validate`; ``command`` the command line the report names. Bad config raises
+    :class:`gapl.config.ConfigError` before any work; failed cells raise RuntimeError after the report is
+    written.
     """
     t0 = time.time()
-    # Validate and plan (no work yet)
-    validate(cfg)
-    selected = selected_tables(cfg)
-    cells, tables = make_plan(cfg)
+    # Validate and plan (no work yet); the plan, the runner and the report read the checked config's dict
+    typed = validate(cfg)
+    cfg = typed.to_dict()
+    selected = selected_tables(typed)
+    cells, tables = make_plan(typed)
     keys = needed(cells, tables, selected)
     check_existing(cells, keys)
     log = print if cfg["progress"] else (lambda *_a, **_k: None)

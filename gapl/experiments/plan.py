@@ -1,7 +1,12 @@
 """The plan of the paper's tables (``recipes/paper_tables.py``): the job's config, its cells and their order.
 
-* :func:`validate` checks every field of ``recipes/config/paper_tables.yaml`` (names and allowed
-  values, before any work) and returns the selected budget; :func:`selected_tables`.
+* The job's config: :class:`PaperTablesConfig`, one typed section per concern (``cluster``:
+  :class:`gapl.experiments.ray_cluster.ClusterConfig`; ``llm``, ``case_study``, ``estimate``; ``budgets``: the
+  three :class:`BudgetConfig`, each with its per-table sections and ``envsens``), every field with its default,
+  doc and allowed values (:func:`gapl.config.option`); the budgets' values are :data:`BUDGET_DEFAULTS`. It is
+  registered in Hydra as :data:`SCHEMA_NAME`, which ``recipes/config/paper_tables.yaml`` composes.
+  :func:`validate` (:meth:`PaperTablesConfig.from_dict`) checks every field before any work;
+  :func:`config_values` is the plain dict the plan, the runner and the report read; :func:`selected_tables`.
 * :class:`Cell`: one unit of work, a directory under ``runs`` with a ``result.json`` written when it
   finishes; ``artifact`` (warm-up data and grounder of one (scenario, N, L, samples)), ``train``
   (one main-job run), ``eval`` (one planner on one evaluation seed), ``score`` (shaped return of an
@@ -25,13 +30,27 @@ import dataclasses
 import functools
 import json
 import math
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from omegaconf import OmegaConf
 
-from gapl.config import ConfigError, check_choice, check_float, check_int, check_keys, load_recipe_config
+from gapl.config import (
+    ConfigError,
+    check_choice,
+    check_config,
+    check_float,
+    check_int,
+    check_keys,
+    from_mapping,
+    interpolate,
+    load_recipe_config,
+    option,
+    to_mapping,
+)
 from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM, PRESETS
 from gapl.experiments.ray_cluster import ClusterConfig, cluster_estimate
 from gapl.llm.evaluator import LLMConfig
@@ -41,16 +60,7 @@ CONFIG_DIR = ROOT / "recipes" / "config"
 TABLES = ("table1", "table2", "table3", "fig3", "appf", "table4", "envsens")
 """The tables and figures ``tables=`` selects from (``all``: every one)."""
 BUDGETS = ("tiny", "small", "paper")
-"""The ``budget=`` values; each is a section of ``budgets`` in the YAML with every :data:`BUDGET_KEYS` key."""
-TOP_KEYS = ("budget", "tables", "out", "runs", "artifacts", "workers", "retries", "cluster", "horizon", "dry_run",
-            "report_only", "progress", "llm", "method_labels", "weight_configs", "case_study", "estimate", "budgets")
-BUDGET_KEYS = ("seeds", "sensitivity_seeds", "frames", "frames_per_batch", "num_envs", "eval_episodes",
-               "eval_max_steps", "warmup_samples", "vehicles_count", "grounder", "train_overrides", "table1", "table2",
-               "table3", "fig3", "appf", "table4", "envsens")
-ENVSENS_KEYS = ("scenario", "seeds", "eval_episodes", "methods", "grid_methods", "grid")
-"""Keys of a budget's ``envsens`` section (the environment-sensitivity table, :func:`validate_envsens`)."""
-ESTIMATE_KEYS = ("train_frames_per_s", "warmup_samples_per_s", "env_steps_per_s", "episode_steps", "cell_start_s",
-                 "grounder_s", "parallel_speedup", "score_steps_per_s")
+"""The ``budget=`` values: the fields of :class:`BudgetsConfig` (their values: :data:`BUDGET_DEFAULTS`)."""
 TRAINED = {"gapl": "gapl", "ppo": "wo_distiller"}
 """Table 1's trained methods -> their training preset (the other methods are planners, not trained)."""
 
@@ -103,154 +113,492 @@ def cli(recipe: str, overrides: dict[str, Any]) -> str:
     return f"python recipes/{recipe}.py " + " ".join(f"{k}={val(v)}" for k, v in overrides.items())
 
 
-def validate(cfg: dict[str, Any]) -> dict[str, Any]:
-    """Check every field of this recipe's config before any work; returns the selected budget."""
-    from gapl.envs import SCENARIOS
-    from gapl.evaluation.planners import PLANNERS
+# ------------------------------------------------------------------------------------ config
 
-    check_keys("config", cfg, TOP_KEYS)
-    check_choice("budget", cfg["budget"], BUDGETS)
-    tables = selected_tables(cfg)
-    for t in tables:
-        check_choice("tables[]", t, TABLES)
-    check_int("workers", cfg["workers"], min_value=1, max_value=16)
-    check_int("retries", cfg["retries"], min_value=0, max_value=10)
-    ClusterConfig.from_dict(cfg.get("cluster"))
-    check_int("horizon", cfg["horizon"], min_value=1, max_value=100)
-    for key in ("dry_run", "report_only", "progress"):
-        check_choice(key, cfg[key], (True, False))
-    check_keys("method_labels", cfg["method_labels"], PLANNERS)
-    for name, w in cfg["weight_configs"].items():
-        if not (isinstance(w, list) and len(w) == 3):
-            raise ConfigError(f"weight_configs.{name}={w!r} must be [w_llm, w_gro, w_env]")
-        for i, x in enumerate(w):
-            check_float(f"weight_configs.{name}[{i}]", x, min_value=0.0, max_value=1.0)
-        if not math.isclose(sum(w), 1.0, abs_tol=1e-6):
-            raise ConfigError(f"weight_configs.{name}={w!r} must sum to 1 (the paper's constraint)")
-    if "blue" not in cfg["weight_configs"]:
-        raise ConfigError(f"weight_configs lacks 'blue' (the weights of every table but Appendix F); "
-                          f"given keys: {sorted(cfg['weight_configs'])}")
-    check_keys("case_study", cfg["case_study"], ("scenarios", "methods"))
-    for s in cfg["case_study"]["scenarios"]:
-        check_choice("case_study.scenarios[]", s, SCENARIOS)
-    for m in cfg["case_study"]["methods"]:
-        check_choice("case_study.methods[]", m, PLANNERS)
-    est = cfg["estimate"]
-    check_keys("estimate", est, ESTIMATE_KEYS)
-    for key in ("train_frames_per_s", "warmup_samples_per_s", "env_steps_per_s", "episode_steps"):
-        for s in SCENARIOS:
-            if s not in est[key]:
-                raise ConfigError(f"estimate.{key} lacks scenario {s!r}; allowed keys: {list(SCENARIOS)}")
-            check_float(f"estimate.{key}.{s}", est[key][s], min_value=0.0, min_inclusive=False)
-    for key in ("cell_start_s", "grounder_s"):
-        check_float(f"estimate.{key}", est[key], min_value=0.0)
-    check_float("estimate.parallel_speedup", est["parallel_speedup"], min_value=0.0, min_inclusive=False)
-    check_float("estimate.score_steps_per_s", est["score_steps_per_s"], min_value=0.0, min_inclusive=False)
-    check_keys("budgets", cfg["budgets"], BUDGETS)
-    for name in (cfg["budget"], "paper"):  # the report puts the budget beside the paper's
-        if name not in cfg["budgets"]:
-            raise ConfigError(f"budgets.{name} is missing; allowed keys: {list(BUDGETS)}")
+SCHEMA_NAME = "paper_tables_schema"
+"""Hydra ``ConfigStore`` name of :class:`PaperTablesConfig`'s defaults (``defaults: [paper_tables_schema, _self_]``
+in ``recipes/config/paper_tables.yaml``)."""
 
-    name = cfg["budget"]
-    b = cfg["budgets"][name]
-    p = f"budgets.{name}"
-    check_keys(p, b, BUDGET_KEYS)
-    missing = sorted(set(BUDGET_KEYS) - set(b))
-    if missing:
-        raise ConfigError(f"{p} lacks {missing}; every budget sets {list(BUDGET_KEYS)}")
-    for key in ("seeds", "sensitivity_seeds"):
-        seeds = b[key]
-        if not isinstance(seeds, list) or not seeds or len(set(seeds)) != len(seeds):
-            raise ConfigError(f"{p}.{key}={seeds!r} must be a non-empty list of distinct integers, e.g. [0,1]")
-        for s in seeds:
-            check_int(f"{p}.{key}[]", s, min_value=0)
-    check_int(f"{p}.frames_per_batch", b["frames_per_batch"], min_value=1)
-    check_int(f"{p}.frames", b["frames"], min_value=b["frames_per_batch"])
-    check_int(f"{p}.num_envs", b["num_envs"], min_value=1, max_value=64)
-    if b["frames_per_batch"] % b["num_envs"]:
-        raise ConfigError(f"{p}.frames_per_batch={b['frames_per_batch']} must be a multiple of "
-                          f"{p}.num_envs={b['num_envs']}")
-    check_int(f"{p}.eval_episodes", b["eval_episodes"], min_value=1)
-    if b["eval_max_steps"] is not None:
-        check_int(f"{p}.eval_max_steps", b["eval_max_steps"], min_value=1)
-    check_int(f"{p}.warmup_samples", b["warmup_samples"], min_value=1)
-    check_int(f"{p}.vehicles_count", b["vehicles_count"], min_value=2, max_value=50)
-    check_keys(f"{p}.grounder", b["grounder"], ("max_epochs", "patience"))
-    if not isinstance(b["train_overrides"], dict):
-        raise ConfigError(f"{p}.train_overrides={b['train_overrides']!r} must be a mapping of recipes/gapl_ppo.py "
-                          "fields, e.g. {ppo.epochs: 1}")
+METHOD_LABELS = {"gapl": "GAPL", "ppo": "PPO (plain, wo_distiller)", "idm_mobil": "IDM/MOBIL", "random": "Random",
+                 "saycan": "SayCan-style", "reflexion": "Reflexion-style", "rollout": "Rollout (Plan-R1-like)",
+                 "world_model": "World model (LLMCWM-like)"}
+"""The default ``method_labels``: Table 1's columns, in order, trained methods first (planners:
+:data:`gapl.evaluation.planners.PLANNERS`; ``docs/baselines.md``)."""
 
-    def scenarios(table):
-        check_keys(f"{p}.{table}", b[table], {"table1": ("scenarios", "methods"), "table2": ("scenarios", "presets"),
-                                              "fig3": ("scenarios", "lengths"), "appf": ("scenarios", "configs"),
-                                              "table4": ("scenarios",)}[table])
-        if not b[table]["scenarios"]:
-            raise ConfigError(f"{p}.{table}.scenarios is empty; allowed values: {list(SCENARIOS)}")
-        for s in b[table]["scenarios"]:
-            check_choice(f"{p}.{table}.scenarios[]", s, SCENARIOS)
+WEIGHT_CONFIGS = {"red": [0.3, 0.1, 0.6], "green": [0.5, 0.2, 0.3], "yellow": [0.2, 0.6, 0.2],
+                  "blue": [0.3, 0.6, 0.1]}
+"""The default ``weight_configs``: Appendix F's four (w_llm, w_gro, w_env) schemes; ``blue`` is the paper's best and
+the weights of every table but Appendix F."""
 
-    for table in ("table1", "table2", "fig3", "appf", "table4"):
-        scenarios(table)
-    for m in b["table1"]["methods"]:
-        check_choice(f"{p}.table1.methods[]", m, cfg["method_labels"])
-    if "gapl" not in b["table1"]["methods"]:
-        raise ConfigError(f"{p}.table1.methods must include 'gapl' (the tested method)")
-    for pr in b["table2"]["presets"]:
-        check_choice(f"{p}.table2.presets[]", pr, PRESETS)
-    t3 = b["table3"]
-    check_keys(f"{p}.table3", t3, ("scenario", "sizes", "paper_sizes"))
-    check_choice(f"{p}.table3.scenario", t3["scenario"], SCENARIOS)
-    if not t3["sizes"] or len(t3["sizes"]) != len(t3["paper_sizes"]):
-        raise ConfigError(f"{p}.table3.sizes and paper_sizes must be non-empty lists of the same length")
-    for x in t3["sizes"]:
-        check_int(f"{p}.table3.sizes[]", x, min_value=0)
-    for x in b["fig3"]["lengths"]:
-        check_int(f"{p}.fig3.lengths[]", x, min_value=1, max_value=100)
-    for c in b["appf"]["configs"]:
-        check_choice(f"{p}.appf.configs[]", c, cfg["weight_configs"])
-    for s in b["table4"]["scenarios"]:
-        if s not in b["table1"]["scenarios"]:
-            raise ConfigError(f"{p}.table4.scenarios[]={s!r} must be one of Table 1's scenarios "
-                              f"{b['table1']['scenarios']} (Table 4 reads Table 1's evaluation records)")
-    validate_envsens(b, p)
-    return b
+BUDGET_DEFAULTS: dict[str, dict[str, Any]] = {
+    # tests: 1 scenario (+2 highway envsens evaluations), 1 seed, 64 frames, 1 short episode per evaluation, 12 cells
+    "tiny": {
+        "seeds": [0],
+        "sensitivity_seeds": [0],  # Table 3, Fig. 3, Appendix F
+        "frames": 64,
+        "frames_per_batch": 32,
+        "num_envs": 1,  # 1: in-process, no env worker start-up
+        "eval_episodes": 1,
+        "eval_max_steps": 6,
+        "warmup_samples": 60,  # Table 1's warm-up (paper: 24000)
+        "vehicles_count": 5,  # N (paper and other budgets: 10)
+        "grounder": {"max_epochs": 2, "patience": 10},
+        "train_overrides": {"ppo.minibatch": 16, "ppo.epochs": 1, "ppo.d_model": 16},
+        "table1": {"scenarios": ["merge"], "methods": ["gapl", "idm_mobil", "world_model"]},
+        "table2": {"scenarios": ["merge"], "presets": ["wo_sim", "gapl"]},
+        "table3": {"scenario": "merge", "sizes": [0, 60], "paper_sizes": [0, 24000]},
+        "fig3": {"scenarios": ["merge"], "lengths": [10]},
+        "appf": {"scenarios": ["merge"], "configs": ["blue"]},
+        "table4": {"scenarios": ["merge"]},
+        # 2 cells, no training: the table's code path
+        "envsens": {"scenario": "highway", "seeds": [0], "eval_episodes": 1, "methods": ["idm_mobil"],
+                    "grid_methods": [], "grid": {"lanes_count": [2, 4], "vehicles_density": [2]}},
+    },
+    # fits in 2 hours here (measured without envsens: docs/paper_tables.md; ~1.7 h with it by the estimate)
+    "small": {
+        "seeds": [0, 1],  # Tables 1, 2 (and 4)
+        "sensitivity_seeds": [0],  # Table 3, Fig. 3, Appendix F: one seed (no std); [0, 1] adds ~14 min (estimate)
+        "frames": 2048,  # 8 PPO iterations of 256 frames (4096 frames: over 2 h here)
+        "frames_per_batch": 256,
+        "num_envs": 4,  # paper, Appendix A
+        "eval_episodes": 8,
+        "eval_max_steps": None,
+        "warmup_samples": 2400,  # the paper's sizes / 10
+        "vehicles_count": 10,
+        # the paper's; 60 / 10 leaves the grounder near the mean (docs/grounder.md)
+        "grounder": {"max_epochs": 300, "patience": 20},
+        "train_overrides": {},
+        "table1": {"scenarios": ["highway", "merge", "roundabout", "intersection"],
+                   "methods": ["gapl", "ppo", "idm_mobil", "random", "saycan", "reflexion", "rollout", "world_model"]},
+        "table2": {"scenarios": ["highway"], "presets": ["wo_llm", "wo_sim", "wo_distiller", "gapl"]},
+        "table3": {"scenario": "intersection", "sizes": [0, 800, 1200, 1800, 2400],
+                   "paper_sizes": [0, 8000, 12000, 18000, 24000]},
+        "fig3": {"scenarios": ["highway"], "lengths": [8, 10, 12, 16]},  # Appendix A's L
+        "appf": {"scenarios": ["highway"], "configs": ["red", "green", "yellow", "blue"]},
+        "table4": {"scenarios": ["roundabout", "intersection"]},
+        # 1 seed (no std), 2 episodes per cell; trained-at-one-configuration GAPL / PPO are Table 1's seed-0 runs,
+        # the grid-trained ones 2 more runs and a warm-up + grounder over the grid
+        "envsens": {"scenario": "highway", "seeds": [0], "eval_episodes": 2,
+                    "methods": ["gapl", "ppo", "idm_mobil", "rollout"], "grid_methods": ["gapl", "ppo"],
+                    "grid": {"lanes_count": [2, 3, 4], "vehicles_density": [2, 3]}},
+    },
+    # Appendix A sizes; 920 cells, ~16 days wall here by the estimate
+    "paper": {
+        "seeds": [0, 1, 2, 3, 4],
+        "sensitivity_seeds": [0, 1, 2, 3, 4],
+        "frames": 200000,
+        "frames_per_batch": 256,
+        "num_envs": 4,
+        "eval_episodes": 20,
+        "eval_max_steps": None,
+        "warmup_samples": 24000,
+        "vehicles_count": 10,
+        "grounder": {"max_epochs": 300, "patience": 20},
+        "train_overrides": {},
+        "table1": {"scenarios": ["highway", "merge", "roundabout", "intersection"],
+                   "methods": ["gapl", "ppo", "idm_mobil", "random", "saycan", "reflexion", "rollout", "world_model"]},
+        "table2": {"scenarios": ["highway", "merge", "roundabout", "intersection"],
+                   "presets": ["wo_llm", "wo_sim", "wo_distiller", "gapl"]},
+        "table3": {"scenario": "intersection", "sizes": [0, 8000, 12000, 18000, 24000],
+                   "paper_sizes": [0, 8000, 12000, 18000, 24000]},
+        "fig3": {"scenarios": ["highway", "merge", "roundabout", "intersection"], "lengths": [8, 10, 12, 16]},
+        "appf": {"scenarios": ["highway", "merge", "roundabout", "intersection"],
+                 "configs": ["red", "green", "yellow", "blue"]},
+        "table4": {"scenarios": ["roundabout", "intersection"]},
+        "envsens": {"scenario": "highway", "seeds": [0, 1, 2, 3, 4], "eval_episodes": 20,  # Appendix A grid
+                    "methods": ["gapl", "ppo", "idm_mobil", "rollout"], "grid_methods": ["gapl", "ppo"],
+                    "grid": {"lanes_count": [2, 3, 4], "vehicles_density": [2, 3]}},
+    },
+}
+"""The values of the three budgets (``budgets.tiny``, ``budgets.small``, ``budgets.paper``): the one place they are
+written (what each shrinks: ``docs/paper_tables.md``). Each sets every field of :class:`BudgetConfig`; they are
+the defaults of :class:`BudgetsConfig`'s fields, so ``budgets.small.frames=4096`` overrides one value."""
 
 
-def validate_envsens(b: dict[str, Any], p: str) -> None:
-    """The budget ``p``'s ``envsens`` section: ``scenario`` (highway: the grid knobs exist there only),
-    ``seeds`` (training and evaluation seeds), ``eval_episodes`` per seed and cell, ``methods`` (trained
-    at the tables' configuration, or planners: :data:`gapl.experiments.env_sensitivity.METHODS`),
-    ``grid_methods`` (trained over ``grid``: keys of :data:`TRAINED`) and ``grid`` (the cells,
-    :class:`gapl.envs.grid.EnvGrid`)."""
-    from gapl.envs.grid import EnvGrid
-    from gapl.experiments.env_sensitivity import METHODS
+def _check_list(name: str, value: Any, allowed: Any = None, *, nonempty: bool = False) -> None:
+    """``value`` must be a list (non-empty if ``nonempty``) of ``allowed`` values (``None``: any)."""
+    hint = f"; allowed values: {list(allowed)}" if allowed is not None else ""
+    if not isinstance(value, list):
+        raise ConfigError(f"{name}={value!r} must be a list{hint}")
+    if nonempty and not value:
+        raise ConfigError(f"{name} is empty{hint}")
+    if allowed is not None:
+        for v in value:
+            check_choice(f"{name}[]", v, allowed)
 
-    e, q = b["envsens"], f"{p}.envsens"
-    check_keys(q, e, ENVSENS_KEYS)
-    missing = sorted(set(ENVSENS_KEYS) - set(e))
-    if missing:
-        raise ConfigError(f"{q} lacks {missing}; it sets {list(ENVSENS_KEYS)}")
-    check_choice(f"{q}.scenario", e["scenario"], ("highway",))
-    seeds = e["seeds"]
-    if not isinstance(seeds, list) or not seeds or len(set(seeds)) != len(seeds):
-        raise ConfigError(f"{q}.seeds={seeds!r} must be a non-empty list of distinct integers, e.g. [0]")
+
+def _check_seeds(name: str, seeds: Any, example: str) -> None:
+    """``seeds``: a non-empty list of distinct integers >= 0."""
+    if not isinstance(seeds, list) or not seeds or len(set(map(repr, seeds))) != len(seeds):
+        raise ConfigError(f"{name}={seeds!r} must be a non-empty list of distinct integers, e.g. {example}")
     for s in seeds:
-        check_int(f"{q}.seeds[]", s, min_value=0)
-    check_int(f"{q}.eval_episodes", e["eval_episodes"], min_value=1)
-    for key, allowed in (("methods", METHODS), ("grid_methods", TRAINED)):
-        if not isinstance(e[key], list):
-            raise ConfigError(f"{q}.{key}={e[key]!r} must be a list of {list(allowed)}")
-        for m in e[key]:
-            check_choice(f"{q}.{key}[]", m, allowed)
-    if not e["methods"] and not e["grid_methods"]:
-        raise ConfigError(f"{q}.methods and {q}.grid_methods are both empty; allowed values: {list(METHODS)} "
-                          f"and {list(TRAINED)}")
-    EnvGrid.from_mapping(e["grid"], e["scenario"], vehicles_count=b["vehicles_count"], field=f"{q}.grid")
+        check_int(f"{name}[]", s, min_value=0)
 
 
-def selected_tables(cfg: dict[str, Any]) -> list[str]:
+@dataclass(frozen=True)
+class GrounderBudget:
+    """A budget's ``grounder:`` the grounder training of its artifact cells (``recipes/gapl_ppo.py grounder.*``)."""
+
+    max_epochs: int = option(doc="grounder.max_epochs of every artifact cell (in the grounder's directory name)",
+                             min=1)
+    patience: int = option(doc="grounder.patience: epochs without a better validation loss before it stops", min=1)
+
+
+@dataclass(frozen=True)
+class Table1Budget:
+    """A budget's ``table1:`` Table 1, every method on every scenario (Table 4 reads its cells)."""
+
+    scenarios: list = option(doc="the rows: a non-empty list of gapl.envs.SCENARIOS")
+    methods: list = option(doc="the columns: keys of method_labels (trained: gapl, ppo; the others are planners); "
+                               "must include gapl")
+
+
+@dataclass(frozen=True)
+class Table2Budget:
+    """A budget's ``table2:`` Table 2, the ablation presets."""
+
+    scenarios: list = option(doc="a non-empty list of gapl.envs.SCENARIOS")
+    presets: list = option(doc="recipes/gapl_ppo.py presets (gapl.decision.pipeline.PRESETS)")
+
+
+@dataclass(frozen=True)
+class Table3Budget:
+    """A budget's ``table3:`` Table 3, the warm-up size (size 0: no grounder, preset wo_sim)."""
+
+    scenario: str = option(doc="one of gapl.envs.SCENARIOS")
+    sizes: list = option(doc="warm-up samples of this budget, integers >= 0 (0: no grounder)")
+    paper_sizes: list = option(doc="the paper's size of each entry of sizes (the table's labels); same length")
+
+
+@dataclass(frozen=True)
+class Fig3Budget:
+    """A budget's ``fig3:`` Fig. 3, the rollout length L."""
+
+    scenarios: list = option(doc="a non-empty list of gapl.envs.SCENARIOS")
+    lengths: list = option(doc="rollout lengths L, integers in [1, 100] (warm-up rollouts, LLM prompt)")
+
+
+@dataclass(frozen=True)
+class AppFBudget:
+    """A budget's ``appf:`` Appendix F, the reward weight schemes."""
+
+    scenarios: list = option(doc="a non-empty list of gapl.envs.SCENARIOS")
+    configs: list = option(doc="keys of weight_configs")
+
+
+@dataclass(frozen=True)
+class Table4Budget:
+    """A budget's ``table4:`` Table 4, decision time and LLM use, from Table 1's evaluation records."""
+
+    scenarios: list = option(doc="a non-empty list of table1.scenarios")
+
+
+@dataclass(frozen=True)
+class EnvsensBudget:
+    """A budget's ``envsens:`` the environment-sensitivity table (:meth:`PlanBuilder.env_sensitivity`)."""
+
+    scenario: str = option(doc="highway: the grid's knobs exist there only", choices=("highway",))
+    seeds: list = option(doc="training and evaluation seeds: a non-empty list of distinct integers >= 0")
+    eval_episodes: int = option(doc="evaluation episodes per seed and grid cell", min=1)
+    methods: list = option(doc="trained at the tables' configuration (gapl, ppo: Table 1's runs) or planners "
+                               "(gapl.experiments.env_sensitivity.METHODS)")
+    grid_methods: list = option(doc="trained over grid, with a warm-up and grounder drawn over it: keys of "
+                                    "gapl.experiments.plan.TRAINED")
+    grid: dict = option(doc="the cells, {knob: [values]} (gapl.envs.grid.EnvGrid), e.g. "
+                            "{lanes_count: [2, 3, 4], vehicles_density: [2, 3]}")
+
+    def check_in(self, q: str, vehicles_count: int) -> None:
+        """The lists and the grid, with field names under ``q`` (``budgets.<budget>.envsens``)."""
+        from gapl.envs.grid import EnvGrid
+        from gapl.experiments.env_sensitivity import METHODS
+
+        _check_seeds(f"{q}.seeds", self.seeds, "[0]")
+        for key, allowed in (("methods", METHODS), ("grid_methods", TRAINED)):
+            _check_list(f"{q}.{key}", getattr(self, key), allowed)
+        if not self.methods and not self.grid_methods:
+            raise ConfigError(f"{q}.methods and {q}.grid_methods are both empty; allowed values: {list(METHODS)} "
+                              f"and {list(TRAINED)}")
+        EnvGrid.from_mapping(self.grid, self.scenario, vehicles_count=vehicles_count, field=f"{q}.grid")
+
+
+@dataclass(frozen=True)
+class BudgetConfig:
+    """One budget (``budgets.<name>``): the sizes every table is run at. No field has a default here: each budget
+    sets all of them (their values: :data:`BUDGET_DEFAULTS`). Scalar fields are checked by their metadata in every
+    budget; the lists and the rules about several fields in the selected budget (:meth:`check_in`)."""
+
+    seeds: list = option(doc="training and evaluation seeds of Tables 1, 2 and 4: distinct integers >= 0")
+    sensitivity_seeds: list = option(doc="seeds of Table 3, Fig. 3 and Appendix F: distinct integers >= 0")
+    frames: int = option(doc="ppo.total_frames of every training run, >= frames_per_batch", min=1)
+    frames_per_batch: int = option(doc="ppo.frames_per_batch, a multiple of num_envs", min=1)
+    num_envs: int = option(doc="ppo.num_envs, parallel envs per training run (1: in-process)", min=1, max=64)
+    eval_episodes: int = option(doc="evaluation episodes per seed of every evaluation cell", min=1)
+    eval_max_steps: int | None = option(doc="cap on decision steps per evaluation episode (null: the env's own end)",
+                                        min=1)
+    warmup_samples: int = option(doc="warm-up (state, action) samples of every table but Table 3 (paper: 24000)",
+                                 min=1)
+    vehicles_count: int = option(doc="N, observed vehicles (ego included) of every cell", min=2, max=50)
+    grounder: GrounderBudget = field()
+    train_overrides: dict = option(doc="further recipes/gapl_ppo.py overrides of every training and artifact cell "
+                                       "(dotted keys or nested), e.g. {ppo.epochs: 1}")
+    table1: Table1Budget = field()
+    table2: Table2Budget = field()
+    table3: Table3Budget = field()
+    fig3: Fig3Budget = field()
+    appf: AppFBudget = field()
+    table4: Table4Budget = field()
+    envsens: EnvsensBudget = field()
+
+    def check_in(self, p: str, cfg: PaperTablesConfig) -> None:
+        """The lists and the rules about several fields, with field names under ``p`` (``budgets.<budget>``);
+        ``cfg``: the whole config (``method_labels``, ``weight_configs``)."""
+        from gapl.envs import SCENARIOS
+
+        for key in ("seeds", "sensitivity_seeds"):
+            _check_seeds(f"{p}.{key}", getattr(self, key), "[0,1]")
+        check_int(f"{p}.frames", self.frames, min_value=self.frames_per_batch)
+        if self.frames_per_batch % self.num_envs:
+            raise ConfigError(f"{p}.frames_per_batch={self.frames_per_batch} must be a multiple of "
+                              f"{p}.num_envs={self.num_envs}")
+        for table in ("table1", "table2", "fig3", "appf", "table4"):
+            _check_list(f"{p}.{table}.scenarios", getattr(self, table).scenarios, SCENARIOS, nonempty=True)
+        _check_list(f"{p}.table1.methods", self.table1.methods, cfg.method_labels)
+        if "gapl" not in self.table1.methods:
+            raise ConfigError(f"{p}.table1.methods must include 'gapl' (the tested method)")
+        _check_list(f"{p}.table2.presets", self.table2.presets, PRESETS)
+        t3 = self.table3
+        check_choice(f"{p}.table3.scenario", t3.scenario, SCENARIOS)
+        if not (isinstance(t3.sizes, list) and isinstance(t3.paper_sizes, list)) or not t3.sizes \
+                or len(t3.sizes) != len(t3.paper_sizes):
+            raise ConfigError(f"{p}.table3.sizes and paper_sizes must be non-empty lists of the same length")
+        for key in ("sizes", "paper_sizes"):
+            for x in getattr(t3, key):
+                check_int(f"{p}.table3.{key}[]", x, min_value=0)
+        _check_list(f"{p}.fig3.lengths", self.fig3.lengths)
+        for x in self.fig3.lengths:
+            check_int(f"{p}.fig3.lengths[]", x, min_value=1, max_value=100)
+        _check_list(f"{p}.appf.configs", self.appf.configs, cfg.weight_configs)
+        for s in self.table4.scenarios:
+            if s not in self.table1.scenarios:
+                raise ConfigError(f"{p}.table4.scenarios[]={s!r} must be one of Table 1's scenarios "
+                                  f"{self.table1.scenarios} (Table 4 reads Table 1's evaluation records)")
+        self.envsens.check_in(f"{p}.envsens", self.vehicles_count)
+
+
+def _default_budget(name: str) -> BudgetConfig:
+    return from_mapping(BudgetConfig, copy.deepcopy(BUDGET_DEFAULTS[name]), f"budgets.{name}", strict=False)
+
+
+@dataclass(frozen=True)
+class BudgetsConfig:
+    """``budgets:`` the three sizes ``budget=`` selects from; each field's default is its entry of
+    :data:`BUDGET_DEFAULTS`. The report puts the selected budget beside ``paper``."""
+
+    tiny: BudgetConfig = field(default_factory=lambda: _default_budget("tiny"))
+    small: BudgetConfig = field(default_factory=lambda: _default_budget("small"))
+    paper: BudgetConfig = field(default_factory=lambda: _default_budget("paper"))
+
+
+@dataclass(frozen=True)
+class TablesLLMConfig:
+    """``llm:`` the LLM settings every cell gets (``llm.model``, ``llm.cache_path`` of its recipe); the other
+    :class:`gapl.llm.evaluator.LLMConfig` fields keep the recipes' defaults."""
+
+    model: str = option(LLMConfig.model, "any litellm model string; gapl-rules/v1 is rule-based, not a language "
+                                         "model")
+    cache_path: str | None = option(LLMConfig.cache_path, "the sqlite response cache all cells share (null: none)")
+
+
+@dataclass(frozen=True)
+class CaseStudyConfig:
+    """``case_study:`` the Fig. 4-like figure: seed 0, episode 0 of each method."""
+
+    scenarios: list = option(default_factory=lambda: ["intersection", "roundabout"],
+                             doc="those in Table 1 are drawn; none of them: Table 1's first scenario")
+    methods: list = option(default_factory=lambda: ["gapl", "ppo", "rollout", "world_model"],
+                           doc="planners (gapl.evaluation.planners.PLANNERS); those in Table 1 are drawn")
+
+    def check(self) -> None:
+        from gapl.envs import SCENARIOS
+        from gapl.evaluation.planners import PLANNERS
+
+        _check_list("case_study.scenarios", self.scenarios, SCENARIOS)
+        _check_list("case_study.methods", self.methods, PLANNERS)
+
+
+ESTIMATE_SCENARIO_FIELDS = ("train_frames_per_s", "warmup_samples_per_s", "env_steps_per_s", "episode_steps")
+"""The fields of :class:`EstimateConfig` that hold one positive number per scenario."""
+
+
+@dataclass(frozen=True)
+class EstimateConfig:
+    """``estimate:`` single-cell speeds on this machine (2 cores), used only for the time estimate printed before
+    work (``docs/paper_tables.md`` says where each number comes from)."""
+
+    train_frames_per_s: dict = option(default_factory=lambda: {"highway": 30, "merge": 42, "roundabout": 24,
+                                                               "intersection": 16},
+                                      doc="PPO frames per second of a training cell per scenario (4 envs, GAPL "
+                                          "stack; plain PPO: x1.2)")
+    warmup_samples_per_s: dict = option(default_factory=lambda: {"highway": 18, "merge": 40, "roundabout": 12,
+                                                                 "intersection": 7.9},
+                                        doc="warm-up samples per second per scenario (L = 10, 2 workers; x 10 / L)")
+    env_steps_per_s: dict = option(default_factory=lambda: {"highway": 45, "merge": 70, "roundabout": 38,
+                                                            "intersection": 25},
+                                   doc="evaluation decision steps per second per scenario, one core (rollout: "
+                                       "/ (1 + 3 L))")
+    episode_steps: dict = option(default_factory=lambda: {"highway": 30, "merge": 20, "roundabout": 11,
+                                                          "intersection": 13},
+                                 doc="decision steps of a full episode per scenario (capped by eval_max_steps)")
+    score_steps_per_s: float = option(25.0, "shaped-return replay steps per second (recipes/shaped_return.py): "
+                                            "measured 11 s per small-budget cell", min=0.0, min_inclusive=False)
+    cell_start_s: float = option(10.0, "seconds per cell for process start, imports, env construction", min=0.0)
+    grounder_s: float = option(45.0, "seconds of grounder training per artifact cell", min=0.0)
+    parallel_speedup: float = option(1.4, "wall-time gain of workers=2 over workers=1 (measured 1.27-1.47x, "
+                                          "docs/paper_tables.md)", min=0.0, min_inclusive=False)
+
+    def check(self) -> None:
+        from gapl.envs import SCENARIOS
+
+        for key in ESTIMATE_SCENARIO_FIELDS:
+            values = getattr(self, key)
+            for s in SCENARIOS:
+                if s not in values:
+                    raise ConfigError(f"estimate.{key} lacks scenario {s!r}; allowed keys: {list(SCENARIOS)}")
+                check_float(f"estimate.{key}.{s}", values[s], min_value=0.0, min_inclusive=False)
+
+
+@dataclass(frozen=True)
+class PaperTablesConfig:
+    """``recipes/paper_tables.py``'s config: which budget and tables, where, how many cells at a time, and the
+    sizes of each budget. Every default is written here (the budgets' values: :data:`BUDGET_DEFAULTS`);
+    ``recipes/config/paper_tables.yaml`` composes the Hydra schema :data:`SCHEMA_NAME`. Built and checked by
+    :meth:`from_dict` (:func:`validate`); the plan, the runner and the report read its plain dict
+    (:meth:`to_dict`). ``${...}`` in ``out``, ``runs`` and ``artifacts`` are replaced by the config's values."""
+
+    budget: str = option("small", "the budget: tiny (tests), small (2 hours here), paper (Appendix A)",
+                         choices=BUDGETS)
+    tables: str | list = option("all", f"all, or a list of: {' '.join(TABLES)}")
+    out: str = option("docs/results/${budget}", "the report's directory: tables.md, results.json, PNGs")
+    runs: str = option("runs/paper/${budget}", "one directory per cell (training run / evaluation)")
+    artifacts: str = option("artifacts/paper", "warm-up data and grounders, one per (scenario, N, L, samples); "
+                                               "shared by budgets")
+    workers: int = option(2, "CPUs of the embedded Ray: cells at the same time (each a fresh process)", min=1,
+                          max=16)
+    retries: int = option(2, "times a cell whose worker process died is run again (it resumes)", min=0, max=10)
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    horizon: int = option(10, "L of every table but Fig. 3 (warm-up rollouts, LLM prompt)", min=1, max=100)
+    dry_run: bool = option(False, "print the plan and the time estimate, run nothing")
+    report_only: bool = option(False, "write the tables from the cells finished so far, run nothing")
+    progress: bool = option(True, "one line per finished cell")
+    llm: TablesLLMConfig = field(default_factory=TablesLLMConfig)
+    method_labels: dict = option(default_factory=lambda: dict(METHOD_LABELS),
+                                 doc="Table 1's columns, in order: planner -> label (gapl.evaluation.planners; "
+                                     "docs/baselines.md); trained methods first")
+    weight_configs: dict = option(default_factory=lambda: copy.deepcopy(WEIGHT_CONFIGS),
+                                  doc="Appendix F: name -> [w_llm, w_gro, w_env], each in [0, 1], summing to 1; "
+                                      "blue: the weights of every other table")
+    case_study: CaseStudyConfig = field(default_factory=CaseStudyConfig)
+    estimate: EstimateConfig = field(default_factory=EstimateConfig)
+    budgets: BudgetsConfig = field(default_factory=BudgetsConfig)
+
+    @classmethod
+    def from_dict(cls, raw: Mapping[str, Any] | PaperTablesConfig) -> PaperTablesConfig:
+        """The checked config of a plain nested dict (Hydra's; missing keys: the defaults) or of a
+        ``PaperTablesConfig``; ``${...}`` in ``out``, ``runs`` and ``artifacts`` resolved. A budget given as a
+        mapping sets every field (a budget has no defaults of its own). A ``defaults`` entry (the Hydra defaults
+        list, as ``OmegaConf.load`` of the recipe's YAML returns it) is not a field and is left out.
+        :class:`ConfigError` names the dotted field and the allowed values."""
+        if isinstance(raw, cls):
+            return check_config(raw).resolved()
+        if not isinstance(raw, Mapping):
+            raise ConfigError(f"config={raw!r} must be a mapping")
+        raw = {k: v for k, v in raw.items() if k != "defaults"}
+        budgets = raw.get("budgets")
+        if isinstance(budgets, Mapping):
+            for name, b in budgets.items():
+                if name in BUDGETS:
+                    _check_complete(BudgetConfig, b, f"budgets.{name}", "every budget sets")
+        return from_mapping(cls, raw).resolved()
+
+    def to_dict(self) -> dict[str, Any]:
+        """The plain nested dict (what the plan, the runner and the report read)."""
+        return to_mapping(self)
+
+    def resolved(self) -> PaperTablesConfig:
+        """The config with ``${key}`` / ``${section.key}`` in ``out``, ``runs`` and ``artifacts`` replaced."""
+        return dataclasses.replace(self, **{k: interpolate(self, getattr(self, k)) for k in ("out", "runs",
+                                                                                            "artifacts")})
+
+    @property
+    def selected(self) -> BudgetConfig:
+        """The budget ``budget`` names."""
+        return getattr(self.budgets, self.budget)
+
+    def check(self) -> None:
+        """``tables``, ``method_labels``, ``weight_configs`` and the selected budget (:meth:`BudgetConfig.check_in`);
+        each value alone is checked by its field's metadata."""
+        from gapl.evaluation.planners import PLANNERS
+
+        for t in selected_tables(self):
+            check_choice("tables[]", t, TABLES)
+        check_keys("method_labels", self.method_labels, PLANNERS)
+        for name, w in self.weight_configs.items():
+            if not (isinstance(w, list) and len(w) == 3):
+                raise ConfigError(f"weight_configs.{name}={w!r} must be [w_llm, w_gro, w_env]")
+            for i, x in enumerate(w):
+                check_float(f"weight_configs.{name}[{i}]", x, min_value=0.0, max_value=1.0)
+            if not math.isclose(sum(w), 1.0, abs_tol=1e-6):
+                raise ConfigError(f"weight_configs.{name}={w!r} must sum to 1 (the paper's constraint)")
+        if "blue" not in self.weight_configs:
+            raise ConfigError(f"weight_configs lacks 'blue' (the weights of every table but Appendix F); "
+                              f"given keys: {sorted(self.weight_configs)}")
+        self.selected.check_in(f"budgets.{self.budget}", self)
+
+
+def _check_complete(cls: type, raw: Any, prefix: str, sets: str = "it sets") -> None:
+    """A budget section given as a mapping has no unknown key and sets every field of ``cls`` (nested sections
+    too); anything but a mapping is left to :func:`gapl.config.from_mapping`'s error."""
+    if not isinstance(raw, Mapping):
+        return
+    names = [f.name for f in dataclasses.fields(cls)]
+    check_keys(prefix, raw, names)
+    missing = sorted(set(names) - set(raw))
+    if missing:
+        raise ConfigError(f"{prefix} lacks {missing}; {sets} {names}")
+    hints = typing.get_type_hints(cls)
+    for name in names:
+        if dataclasses.is_dataclass(hints[name]):
+            if raw[name] is None:
+                raise ConfigError(f"{prefix}.{name}=None must be a mapping; allowed keys: "
+                                  f"{[f.name for f in dataclasses.fields(hints[name])]}")
+            _check_complete(hints[name], raw[name], f"{prefix}.{name}")
+
+
+def register_schema() -> None:
+    """Register :data:`SCHEMA_NAME` (the defaults of :class:`PaperTablesConfig`) in Hydra's ``ConfigStore``."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name=SCHEMA_NAME, node=PaperTablesConfig().to_dict())
+
+
+register_schema()
+
+
+def validate(cfg: Mapping[str, Any] | PaperTablesConfig) -> PaperTablesConfig:
+    """Check every field of this recipe's config before any work (:meth:`PaperTablesConfig.from_dict`); returns
+    the checked typed config."""
+    return PaperTablesConfig.from_dict(cfg)
+
+
+def config_values(cfg: Mapping[str, Any] | PaperTablesConfig) -> dict[str, Any]:
+    """The plain nested dict the plan, the runner and the report read, of a checked config or of a mapping
+    checked by :func:`validate` (missing keys: the defaults)."""
+    return (cfg if isinstance(cfg, PaperTablesConfig) else validate(cfg)).to_dict()
+
+
+def selected_tables(cfg: Mapping[str, Any] | PaperTablesConfig) -> list[str]:
     """The tables ``tables=`` selects (``all``, one name or a list)."""
-    t = cfg["tables"]
+    t = cfg.tables if isinstance(cfg, PaperTablesConfig) else cfg["tables"]
     if t == "all":
         return list(TABLES)
     if isinstance(t, str):
@@ -316,7 +664,8 @@ def _gridtag(grid: dict[str, list] | None) -> str:
 
 
 class PlanBuilder:
-    """Builds the cells of every table, one cell per distinct job (cells are shared across tables)."""
+    """Builds the cells of every table, one cell per distinct job (cells are shared across tables). ``cfg``: the
+    plain dict of a checked :class:`PaperTablesConfig` (:func:`config_values`)."""
 
     def __init__(self, cfg: dict[str, Any]):
         self.cfg = cfg
@@ -516,8 +865,10 @@ def _cell_dir(cell: dict[str, Any]) -> str:
     return cell_dir(cell)
 
 
-def make_plan(cfg: dict[str, Any]) -> tuple[dict[str, Cell], dict[str, list[dict[str, Any]]]]:
-    """All cells, and per table its entries (each: labels + the eval/train cells it reads)."""
+def make_plan(cfg: Mapping[str, Any] | PaperTablesConfig) -> tuple[dict[str, Cell], dict[str, list[dict[str, Any]]]]:
+    """All cells, and per table its entries (each: labels + the eval/train cells it reads). ``cfg``: a checked
+    :class:`PaperTablesConfig` or a mapping, checked first (:func:`config_values`; missing keys: the defaults)."""
+    cfg = config_values(cfg)
     pb = PlanBuilder(cfg)
     b = pb.b
     tables: dict[str, list[dict[str, Any]]] = {}

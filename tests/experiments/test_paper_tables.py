@@ -12,15 +12,16 @@ import pytest
 from omegaconf import OmegaConf
 from scipy import stats
 
-from gapl.config import ConfigError
+from gapl.config import ConfigError, describe, load_recipe_config
 from gapl.experiments import paper_tables, plan, report, runner
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def config(tmp_path, **budget_changes):
-    """The yaml config as the recipe sees it, with tmp directories (and changes to the tiny budget)."""
-    cfg = OmegaConf.load(ROOT / "recipes" / "config" / "paper_tables.yaml")
+    """The composed config as the recipe sees it (the schema of its YAML's defaults list), with tmp directories
+    (and changes to the tiny budget)."""
+    cfg = load_recipe_config(ROOT / "recipes" / "config" / "paper_tables.yaml")
     cfg.pop("hydra")
     cfg.budget = "tiny"
     cfg.runs, cfg.artifacts, cfg.out = str(tmp_path / "runs"), str(tmp_path / "art"), str(tmp_path / "out")
@@ -152,6 +153,48 @@ def test_config_errors_before_any_work(tmp_path, override, match):
     res = subprocess.run(cli(tmp_path, override), cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and match in res.stderr, res.stderr[-2000:]
     assert not (tmp_path / "runs").exists() and not (tmp_path / "art").exists()
+
+
+def test_the_yaml_writes_no_default_and_hydra_composes_the_typed_defaults(tmp_path):
+    body = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "paper_tables.yaml"))
+    assert set(body) == {"defaults", "hydra"} and body["defaults"] == [plan.SCHEMA_NAME, "_self_"]
+    composed = load_recipe_config(ROOT / "recipes" / "config" / "paper_tables.yaml")
+    composed.pop("hydra")
+    composed = OmegaConf.to_container(composed, resolve=True)
+    typed = plan.PaperTablesConfig.from_dict({})
+    assert composed == typed.to_dict() and typed.out == "docs/results/small" and typed.runs == "runs/paper/small"
+    assert plan.validate(composed) == typed
+    for name in plan.BUDGETS:  # the budgets' values are written once, in BUDGET_DEFAULTS
+        assert composed["budgets"][name] == plan.BUDGET_DEFAULTS[name]
+    missing = [name for name, _, doc in describe(plan.PaperTablesConfig) if not doc]
+    assert missing == []
+
+
+@pytest.mark.parametrize("change,match", [
+    (lambda c: c["budgets"]["tiny"].pop("frames"), r"budgets.tiny lacks \['frames'\]; every budget sets"),
+    (lambda c: c["budgets"]["tiny"]["envsens"].pop("grid"), r"budgets.tiny.envsens lacks \['grid'\]"),
+    (lambda c: c["budgets"]["tiny"].update(frame=1), r"budgets.tiny: unknown key\(s\) \['frame'\]"),
+    (lambda c: c["budgets"].update(huge={}), r"budgets: unknown key\(s\) \['huge'\]"),
+    (lambda c: c.update(nope=1), r"config: unknown key\(s\) \['nope'\]"),
+    (lambda c: c["budgets"]["paper"].update(num_envs=100), r"budgets.paper.num_envs=100 is out of range"),
+    (lambda c: c["budgets"]["tiny"].update(frames=16), r"budgets.tiny.frames=16 is out of range; allowed values: "
+                                                       r"integers in \[32, inf\]"),
+    (lambda c: c["budgets"]["tiny"].update(num_envs=3), "budgets.tiny.frames_per_batch=32 must be a multiple of "
+                                                        "budgets.tiny.num_envs=3"),
+    (lambda c: c["budgets"]["tiny"]["table3"].update(sizes=[0]), "table3.sizes and paper_sizes must be non-empty"),
+    (lambda c: c["budgets"]["tiny"]["appf"].update(configs=["pink"]), r"budgets.tiny.appf.configs\[\]='pink'"),
+    (lambda c: c["estimate"]["episode_steps"].pop("merge"), "estimate.episode_steps lacks scenario 'merge'"),
+    (lambda c: c["estimate"].update(parallel_speedup=0), "estimate.parallel_speedup=0.0 is out of range"),
+    (lambda c: c["case_study"].update(methods=["cadet"]), r"case_study.methods\[\]='cadet' is not allowed"),
+    (lambda c: c["cluster"].update(address="nowhere"), "cluster.address='nowhere' is not a Ray address"),
+    (lambda c: c.update(workers=0), r"workers=0 is out of range"),
+    (lambda c: c["method_labels"].update(cadet="Cadet"), r"method_labels: unknown key\(s\) \['cadet'\]"),
+])
+def test_typed_config_errors_name_the_dotted_field(tmp_path, change, match):
+    cfg = config(tmp_path)
+    change(cfg)
+    with pytest.raises(ConfigError, match=match):
+        plan.validate(cfg)
 
 
 def test_dry_run_prints_the_plan_and_every_command_and_runs_nothing(tmp_path):
