@@ -9,8 +9,8 @@ Table 1 on merge with GAPL, plain PPO, IDM/MOBIL and random, 1 seed; training wi
 envs, ``--frames`` frames, ``--samples`` warm-up samples of ``--vehicles`` vehicles, ``--episodes``
 evaluation episodes, and every evaluation scored for its shaped return. That is 1 artifact + 2
 training + 4 evaluation + 4 score cells. The order of the two configurations alternates over
-``--repeats``. The printed ratio is what ``estimate.parallel_speedup`` in
-``recipes/config/paper_tables.yaml`` assumes. Machine-dependent: the 2 cores here.
+``--repeats``. The printed ratio is what ``estimate.parallel_speedup``
+(:class:`gapl.experiments.plan.EstimateConfig`) assumes. Machine-dependent: the 2 cores here.
 
 Ray's overhead per cell, two ways: (a) in the workers=1 run, the time :func:`gapl.experiments.runner.execute`
 spent beyond the sum of the cells' own wall times (``result.json``'s ``wall_s``), per cell: Ray's start

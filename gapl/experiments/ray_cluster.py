@@ -41,7 +41,7 @@ _HOST_PORT = re.compile(r"^(?P<host>[A-Za-z0-9._-]+|\[[0-9A-Fa-f:]+\]):(?P<port>
 
 @dataclass(frozen=True)
 class ClusterConfig:
-    """Where the cells run (the ``cluster`` section of ``recipes/config/paper_tables.yaml``)."""
+    """Where the cells run (the ``cluster`` section of :class:`gapl.experiments.plan.PaperTablesConfig`)."""
 
     address: str | None = option(None, "null: an embedded Ray on this machine with `workers` CPUs, started "
                                        "and stopped by the job; `auto` (the cluster `ray start` made on this "
