@@ -55,7 +55,7 @@ import numpy as np
 import gapl.llm  # noqa: F401  (sets LITELLM_LOCAL_MODEL_COST_MAP before litellm is imported)
 from gapl.actions import N_ACTIONS
 from gapl.config import ConfigError, check_choice, check_float, check_int
-from gapl.llm.backends import BATCH_PROMPTS_PARAM, answers_batches
+from gapl.llm.backends import BATCH_PROMPTS_PARAM, RULE_MODELS, answers_batches
 from gapl.llm.cache import ResponseCache, cache_key
 from gapl.llm.parsing import DEFAULT_MAX_ANSWER_CHARS, parse_effects
 from gapl.llm.prompt import build_prompt
@@ -74,7 +74,8 @@ class LLMConfig:
     """LLM stage settings (``llm:`` in the recipes' configs).
 
     Attributes:
-        model: any litellm model string; default ``gapl-rules/v1``, the offline rule-based backend.
+        model: any litellm model string; default ``gapl-rules/v1``, the offline rule-based backend
+            (``gapl-rules/v2``: its rules with the rollouts' repeat-the-action semantics, ``docs/llm.md``).
         temperature: sampling temperature (paper: 0.7).
         max_tokens: answer budget.
         timeout: seconds one request may take as a whole (a wall-clock deadline from sending it to the
@@ -143,6 +144,10 @@ class LLMConfig:
         if not isinstance(self.model, str) or "/" not in self.model:
             raise ConfigError(f"model={self.model!r} must be a litellm model string 'provider/name' "
                               f"(e.g. {DEFAULT_MODEL!r}, 'openai/gpt-4.1-nano', 'ollama/llama3')")
+        if self.provider == "gapl-rules":
+            if self.model.split("/", 1)[1] not in RULE_MODELS:
+                raise ConfigError(f"model={self.model!r}: the rule-based backend has the models "
+                                  f"{[f'gapl-rules/{n}' for n in sorted(RULE_MODELS)]}")
         check_float("temperature", self.temperature, min_value=0.0, max_value=2.0)
         check_int("max_tokens", self.max_tokens, min_value=16)
         check_float("timeout", self.timeout, min_value=0.0, max_value=3600.0, min_inclusive=False)
