@@ -1,10 +1,17 @@
 """Fingerprints of one tiny end-to-end run, read from the files it writes (not from its code).
 
-``tests/decision/test_golden_run.py`` compares them with ``tests/data/golden_run.json``, recorded with the
-code before the package layout of 2026-12 moved modules: the same seeds must give the same warm-up
-data, grounder weights, first PPO batches and final actor. The run uses ``collector.kind=single`` and ``OMP_NUM_THREADS=1``:
-with ``multi_sync`` the first batch is identical run to run but later ones depend on which worker
-delivers first. Regenerate the file only for a change that is meant to alter results:
+``tests/decision/test_golden_run.py`` compares them with ``tests/data/golden_run.json``: the same seeds must
+give the same warm-up data, grounder weights, first PPO batches and final actor. The run uses
+``collector.kind=single`` and ``OMP_NUM_THREADS=1``: with ``multi_sync`` the first batch is identical run to
+run but later ones depend on which worker delivers first.
+
+Two kinds of fingerprint. The warm-up data is simulated in Python and numpy and is hashed (bit for bit on
+every machine). What torch trains (grounder, actor, PPO loss module, distiller) is summarised per tensor by
+its sum and its sum of absolute values, and the PPO history by its numbers: torch picks CPU kernels by
+instruction set (AVX2, AVX-512, ...), so the same code gives weights that differ in the last bits from one
+CPU to another (seen: the history's first PPO loss 0.08960291 on one machine, 0.08960295 on an AMD EPYC
+with AVX-512). The test compares those with a relative tolerance of 1e-4, far below what a changed seed,
+setting or formula moves them. Regenerate the file only for a change that is meant to alter results:
 ``python tests/golden_run.py --write``.
 """
 
@@ -27,12 +34,20 @@ def command(tmp: Path) -> list[str]:
             "warmup.samples=40", "warmup.workers=1", f"warmup.out={tmp / 'wu'}", f"grounder.out={tmp / 'g'}",
             "grounder.max_epochs=2", "ppo.num_envs=2", "ppo.frames_per_batch=32", "ppo.minibatch=16", "ppo.epochs=1",
             "eval.episodes=1", f"llm.cache_path={tmp / 'c.sqlite'}", "progress=false", "env.vehicles_count=5",
-            "ppo.d_model=16", "ppo.total_frames=64", "checkpoint_every=1", "collector.kind=single"]
+            "ppo.d_model=16", "ppo.total_frames=64", "checkpoint_every=1", "collector.kind=single",
+            # the grounder settings the fingerprints were recorded with (the defaults are now lr 1e-3, batch 32)
+            "grounder.lr=1e-4", "grounder.batch_size=128"]
 
 
 def _digest(tensors: dict) -> dict[str, str]:
     return {k: hashlib.sha256(v.detach().contiguous().cpu().numpy().tobytes()).hexdigest()[:16]
             for k, v in sorted(tensors.items())}
+
+
+def _summary(tensors: dict) -> dict[str, list[float]]:
+    """``{name: [sum, sum of |x|]}`` in float64: robust to last-bit differences, moved by any real change."""
+    return {k: [float(v.detach().double().sum()), float(v.detach().double().abs().sum())]
+            for k, v in sorted(tensors.items()) if v.is_floating_point()}
 
 
 def fingerprints(tmp: Path) -> dict:
@@ -51,11 +66,11 @@ def fingerprints(tmp: Path) -> dict:
     return {
         "warmup": _digest({"/".join(k) if isinstance(k, tuple) else k: v
                            for k, v in data.items(include_nested=True, leaves_only=True)}),
-        "grounder": _digest(model),
+        "grounder": _summary(model),
         "history": [{k: v for k, v in row.items() if k != "frames_per_s"} for row in history],
-        "actor": _digest(ckpt["actor"]),
-        "loss": _digest(ckpt["loss"]),
-        "distiller": _digest(ckpt["distiller"]),
+        "actor": _summary(ckpt["actor"]),
+        "loss": _summary(ckpt["loss"]),
+        "distiller": _summary(ckpt["distiller"]),
     }
 
 
