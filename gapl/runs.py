@@ -43,7 +43,7 @@ RESUME_KEYS = ("scenario", "preset", "seed", "env", "warmup.samples", "warmup.ho
 """Config keys (a key names itself and everything under it) that a resumed run must share with the
 checkpoint's run: what defines the env, the data, the reward and the model."""
 
-RESUME_KEYS_GROUNDER = ("grounder.max_epochs", "grounder.patience", "grounder.lr")
+RESUME_KEYS_GROUNDER = ("grounder.max_epochs", "grounder.patience", "grounder.lr", "grounder.batch_size")
 """Also compared for the presets with a grounder (``Preset.uses_grounder``: ``gapl``, ``wo_llm``)."""
 
 RESUME_KEYS_LLM = ("llm.model", "llm.temperature", "llm.n_samples", "llm.quantize")

@@ -62,7 +62,8 @@ class EnvConfig:
 class WarmupStage:
     """``warmup:`` the warm-up data stage (:class:`gapl.effects.warmup.WarmupConfig`)."""
 
-    samples: int = option(2000, "(state, action) samples (paper: 24000)", min=1)
+    samples: int = option(8000, "(state, action) samples (paper: 24000; 8000 keeps the main job near 10 min here, "
+                          "docs/advice.md)", min=1)
     horizon: int = option(WarmupConfig.horizon, "L, decision steps per rollout (also the LLM prompt's horizon)")
     num_rollouts: int = option(WarmupConfig.num_rollouts, "K, rollouts per (state, action)")
     workers: int = option(WarmupConfig.workers, "worker processes (1: in this process)", min=1, max=64)
@@ -86,10 +87,11 @@ class GrounderStage:
     max_epochs: int = option(TrainConfig.max_epochs, "most training epochs (the paper's, Appendix A)")
     patience: int = option(TrainConfig.patience, "early stopping on the validation loss [epochs]")
     lr: float = option(TrainConfig.lr, "Adam learning rate")
+    batch_size: int = option(TrainConfig.batch_size, "states per minibatch (x 5 actions)")
 
     def config(self) -> TrainConfig:
         """The grounder training's config (validates the values)."""
-        return TrainConfig(lr=self.lr, max_epochs=self.max_epochs, patience=self.patience)
+        return TrainConfig(lr=self.lr, batch_size=self.batch_size, max_epochs=self.max_epochs, patience=self.patience)
 
 
 @dataclass(frozen=True)

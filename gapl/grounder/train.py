@@ -1,7 +1,8 @@
 """Warm-up training and evaluation of the grounder (paper: "Warm-up Pre-training", Table 3).
 
 * :func:`split_by_episode`: held-out episodes, never states of one episode on both sides.
-* :func:`train_grounder`: Adam (lr 1e-4, Appendix A), minibatches, early stopping on the
+* :func:`train_grounder`: Adam (lr 1e-3, batch 32 states; Appendix A's lr is 1e-4, measured worse
+  advice in ``docs/advice.md``), minibatches, early stopping on the
   validation loss, tqdm, an optional TorchRL logger; returns the best model and its history.
   With ``checkpoint=`` it writes its whole training state atomically after every epoch (model,
   optimizer, RNG states, epoch, best-so-far, history) and ``resume=True`` continues from it: a
@@ -23,6 +24,7 @@ warning; the recipes retrain a damaged ``grounder.pt`` from the (intact) warm-up
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import hashlib
@@ -74,8 +76,9 @@ class TrainConfig:
     """The grounder's training settings (``train:`` of ``recipes/config/grounder.yaml``); checked on
     construction (:func:`gapl.config.check_config`)."""
 
-    lr: float = option(1e-4, "Adam learning rate (paper, Appendix A)", min=0.0, max=1.0, min_inclusive=False)
-    batch_size: int = option(128, "states per minibatch (x 5 actions)", min=1)
+    lr: float = option(1e-3, "Adam learning rate (the paper's Appendix A: 1e-4; 1e-3 with batch 32 gives better "
+                       "advice, docs/advice.md)", min=0.0, max=1.0, min_inclusive=False)
+    batch_size: int = option(32, "states per minibatch (x 5 actions; not given in the paper)", min=1)
     max_epochs: int = option(300, "most training epochs", min=1)
     patience: int = option(20, "early stopping: epochs without validation improvement before stopping", min=1)
     val_fraction: float = option(0.2, "fraction of *episodes* held out for validation", min=0.0, max=0.9,
@@ -143,6 +146,25 @@ def load_train_state(path: str | os.PathLike) -> dict[str, Any]:
     return state
 
 
+TRAIN_THREADS = 1
+"""torch intra-op threads while :func:`train_grounder` runs (restored afterwards). The grounder's
+minibatches are small (32-128 states x 15 tokens x 64 features), so a second thread has little to
+split, and when anything else runs on the machine every op waits for the descheduled thread: measured
+on this 2-core machine with one other busy process, 0.9 s per epoch on 1 thread against 5-29 s on 2
+(8,000-sample highway warm-up, batch 32; ``docs/grounder.md``)."""
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Run the block with ``torch.set_num_threads(n)``; the previous count is restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def train_grounder(
     obs_train: torch.Tensor,
     eff_train: torch.Tensor,
@@ -164,7 +186,15 @@ def train_grounder(
             data and configs (a fingerprint is checked; a mismatch raises ``ConfigError``).
 
     Returns ``(best model, history)``; history has per-epoch train/val loss per effect dimension.
+    Runs on :data:`TRAIN_THREADS` torch threads.
     """
+    with torch_threads(TRAIN_THREADS):
+        return _train_grounder(obs_train, eff_train, obs_val, eff_val, model_cfg, cfg, logger, progress, desc,
+                               checkpoint, resume)
+
+
+def _train_grounder(obs_train, eff_train, obs_val, eff_val, model_cfg, cfg, logger, progress, desc, checkpoint,
+                    resume):
     from tqdm.auto import tqdm
 
     torch.manual_seed(cfg.seed)
