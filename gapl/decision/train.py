@@ -723,7 +723,7 @@ def _run_locked(cfg: TrainRunConfig, out: Path, resume_state: dict | None) -> di
 
 def format_comparison(summary: dict) -> str:
     """The policy and ``eval.baseline`` side by side on the final evaluation's episodes (one line each):
-    success, collision rate, mean speed, env return and the most frequent actions. Empty without an evaluation."""
+    success, collision rate, progress, mean speed, env return and the action histogram. Empty without an evaluation."""
     if not summary.get("eval_episodes"):
         return ""
     rows = [(f"policy ({summary['preset']})", summary["success_rate"], summary["collision_rate"],
@@ -735,9 +735,10 @@ def format_comparison(summary: dict) -> str:
     lines = [f"{summary['scenario']}, {summary['eval_episodes']} evaluation episodes (the same env seeds for each row):"]
     for name, success, cr, driving, ret in rows:
         success_text = "n/a" if success is None else f"{100 * success:5.1f} %"
-        speed = driving["mean_speed"]["mean"]
+        speed, progress = driving["mean_speed"]["mean"], driving["progress"]["mean"]
         speed_text = "n/a" if speed is None else f"{speed:5.2f} m/s"
+        progress_text = "n/a" if progress is None else f"{progress:6.1f} m"
         lines.append(f"  {name:<{width}}  success {success_text}  CR {100 * cr:5.1f} %  "
-                     f"speed {speed_text}  env return {ret:6.2f}  "
+                     f"progress {progress_text}  speed {speed_text}  env return {ret:6.2f}  "
                      f"actions {driving['actions_text']}")
     return "\n".join(lines)
