@@ -557,6 +557,17 @@ class LLMEffectEvaluator:
             self.counters.cost_usd += cost
         self.budget.add_cost(cost)
 
+    def _wait_to_retry(self, err: Exception, attempt: int, t0: float, prompts: int) -> None:
+        """After a failed try (started at ``t0``, carrying ``prompts`` prompts): count its latency and
+        transport errors, then sleep :meth:`_retry_delay`; re-raises ``err`` when it is not retried."""
+        with self._lock:
+            self.counters.latency_s += time.perf_counter() - t0
+            self.counters.transport_errors += prompts
+        delay = self._retry_delay(err, attempt)
+        if delay is None:
+            raise err
+        time.sleep(delay)
+
     def _request(self, messages: list[dict], n: int) -> tuple[list[str], dict]:
         """One litellm call with bounded retries; returns (choice texts, usage)."""
         cfg = self.config
@@ -569,14 +580,8 @@ class LLMEffectEvaluator:
                 self.counters.calls += 1
             try:
                 resp = _completion(self.litellm, kwargs, cfg.timeout)
-            except Exception as err:  # noqa: BLE001 - classified below
-                with self._lock:
-                    self.counters.latency_s += time.perf_counter() - t0
-                    self.counters.transport_errors += 1
-                delay = self._retry_delay(err, attempt)
-                if delay is None:
-                    raise
-                time.sleep(delay)
+            except Exception as err:  # noqa: BLE001 - classified by _wait_to_retry
+                self._wait_to_retry(err, attempt, t0, prompts=1)
                 attempt += 1
                 continue
             texts = [(c.message.content or "") for c in resp.choices]
@@ -612,14 +617,8 @@ class LLMEffectEvaluator:
                 if len(resp.choices) != len(prompts) * n:
                     raise RuntimeError(f"a batched answer of {len(resp.choices)} choices to {len(prompts)} prompts "
                                        f"x n={n}")
-            except Exception as err:  # noqa: BLE001 - classified below
-                with self._lock:
-                    self.counters.latency_s += time.perf_counter() - t0
-                    self.counters.transport_errors += len(prompts)
-                delay = self._retry_delay(err, attempt)
-                if delay is None:
-                    raise
-                time.sleep(delay)
+            except Exception as err:  # noqa: BLE001 - classified by _wait_to_retry
+                self._wait_to_retry(err, attempt, t0, prompts=len(prompts))
                 attempt += 1
                 continue
             texts = [(c.message.content or "") for c in resp.choices]
