@@ -290,6 +290,9 @@ def test_ctrl_c_cancels_the_cells_stops_ray_and_keeps_the_finished_ones(tmp_path
     assert "interrupted: " in out and "finished cells are kept" in out and "cells:" in err  # the bar
     assert (tmp_path / "runs" / "cells" / "artifact" / "merge-n5-L10-w60-e2p10" / "result.json").exists()
     assert not (started.parent / "result.json").exists()
+    # the artifact cell, and whichever independent cell (IDM/MOBIL's evaluation) finished before the signal
+    finished = len(list((tmp_path / "runs").rglob("result.json")))
+    assert 1 <= finished <= 2
     res = subprocess.run(cli(tmp_path, "dry_run=true"), cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0 and ": 6 cells, 5 to run" in res.stdout.splitlines()[0], res.stdout[-2000:]
+    assert res.returncode == 0 and f": 6 cells, {6 - finished} to run" in res.stdout.splitlines()[0], res.stdout[-2000:]
     assert "  done artifact/merge-n5-L10-w60-e2p10" in res.stdout
