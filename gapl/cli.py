@@ -59,8 +59,7 @@ def exit_after_interrupt(rc: int, message: str = "") -> None:
     That shutdown joins the manager thread of every ``concurrent.futures.ProcessPoolExecutor``
     (``concurrent.futures.process._python_exit``) with no timeout. If a worker was terminated while it
     wrote a result, that thread can block on a partial message for good and the interrupted job never
-    exits: the likely cause of a 2-worker warm-up that once did not exit within 30 s of SIGINT (one
-    in about 30 tries). Nothing is left to save at that point, so skipping the join loses nothing.
+    exits. Nothing is left to save at that point, so skipping the join loses nothing.
     """
     if message:
         print(message, file=sys.stderr)

@@ -35,7 +35,7 @@ def command(tmp: Path) -> list[str]:
             "grounder.max_epochs=2", "ppo.num_envs=2", "ppo.frames_per_batch=32", "ppo.minibatch=16", "ppo.epochs=1",
             "eval.episodes=1", f"llm.cache_path={tmp / 'c.sqlite'}", "progress=false", "env.vehicles_count=5",
             "ppo.d_model=16", "ppo.total_frames=64", "checkpoint_every=1", "collector.kind=single",
-            # the grounder settings the fingerprints were recorded with (the defaults are now lr 1e-3, batch 32)
+            # the grounder settings the fingerprints were recorded with (the defaults are lr 1e-3, batch 32)
             "grounder.lr=1e-4", "grounder.batch_size=128"]
 
 

@@ -500,12 +500,12 @@ def baseline_summary(cfg: TrainRunConfig, records: list[dict]) -> dict | None:
     :func:`gapl.evaluation.metrics.driving_summary` on the final evaluation's episodes (None without one)."""
     if not records:
         return None
-    n = len(records)
+    n, driving = len(records), _driving(records)
     return {"planner": cfg.eval.baseline, "episodes": n, "env_seeds": [r["env_seed"] for r in records],
-            "success_rate": _driving(records)["success_rate"],
+            "success_rate": driving["success_rate"],
             "collision_rate": sum(bool(r["crashed"]) for r in records) / n,
             "return_env": sum(float(r["env_return"]) for r in records) / n,
-            "driving": _driving(records)}
+            "driving": driving}
 
 
 def curve_point(cfg: TrainRunConfig, ckpt, actor, distiller, reward_norm, batch: int, frames: int, budget=None) -> dict:
