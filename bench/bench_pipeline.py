@@ -14,6 +14,12 @@ every state is evaluated (a cache miss and one in-process litellm call, or a hit
 The grounder is randomly initialised at the default size (its cost does not depend on the weights).
 Goals (issue 15): multi_sync plain >= 1.7x single plain, multi_sync gapl >= 0.85x multi_sync plain.
 Also the actor's decision latency at batch 1 (one observation stack [4, N, 5]), 1 thread, median.
+
+    python bench/bench_pipeline.py --ray [--scenarios highway] [--presets wo_distiller gapl]
+
+instead compares ``collector.backend=ray`` (TorchRL's RayCollector on an embedded Ray, 2 actors and
+1 actor) with the local ``multi_sync`` collector (2 workers); goals (issue 18): ray 2 actors >= 0.9x
+local, >= 1.7x ray 1 actor.
 """
 
 from __future__ import annotations
@@ -49,8 +55,10 @@ def _recipe():
     return train
 
 
-def train_fps(recipe, scenario: str, preset: str, kind: str, frames: int, tmp: Path, ckpt: Path) -> tuple[float, float]:
-    """(steady-state training frames/s, seconds from the start to the end of the first batch)."""
+def train_fps(recipe, scenario: str, preset: str, kind: str, frames: int, tmp: Path, ckpt: Path,
+              *collector: str) -> tuple[float, float]:
+    """(steady-state training frames/s, seconds from the start to the end of the first batch);
+    ``collector``: more ``collector.*`` overrides (e.g. ``collector.backend=ray``)."""
     import torch
     from omegaconf import OmegaConf
 
@@ -58,11 +66,11 @@ def train_fps(recipe, scenario: str, preset: str, kind: str, frames: int, tmp: P
 
     base = load_recipe_config(ROOT / "recipes" / "config" / "gapl_ppo.yaml")  # schema defaults + the YAML
     base.pop("hydra", None)
-    run = tmp / f"{scenario}-{preset}-{kind}"
+    run = tmp / "-".join([scenario, preset, kind, *(c.split(".", 1)[-1] for c in collector)])
     cfg = OmegaConf.to_container(OmegaConf.merge(base, OmegaConf.from_dotlist([
         f"scenario={scenario}", f"preset={preset}", f"collector.kind={kind}", f"ppo.total_frames={frames}",
-        f"out={run}", "progress=false", f"llm.cache_path={run / 'llm.sqlite'}", f"checkpoint_every={10**6}"])),
-        resolve=True)
+        f"out={run}", "progress=false", f"llm.cache_path={run / 'llm.sqlite'}", f"checkpoint_every={10**6}",
+        *collector])), resolve=True)
     cfg = recipe.validate(cfg)
     run.mkdir(parents=True)
     clock = _Clock()
@@ -83,7 +91,12 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenarios", nargs="+", default=["highway", "merge", "roundabout", "intersection"])
     p.add_argument("--frames", type=int, default=768, help="training frames per run (3 batches of 256)")
+    p.add_argument("--ray", action="store_true", help="instead: collector.backend=ray with 1 and 2 actors against "
+                   "the local multi_sync collector (2 workers), for --presets")
+    p.add_argument("--presets", nargs="+", default=["wo_distiller", "gapl"], help="with --ray")
     a = p.parse_args()
+    if a.ray:
+        return ray_table(a)
     tmp = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
     recipe = _recipe()
     rows = []
@@ -123,6 +136,41 @@ def main():
             ts.append((time.perf_counter() - t) * 1e3)
     print(f"\n| actor decision latency, batch 1, 1 thread | median {statistics.median(ts):.3f} ms | "
           f"p90 {sorted(ts)[int(0.9 * len(ts))]:.3f} ms |")
+
+
+def ray_table(a) -> None:
+    """Issue 18's training table: frames/s of ``collector.backend=ray`` (2 actors, 1 actor) and of the
+    local ``multi_sync`` collector (2 workers), interleaved per scenario and preset (Ray start-up
+    and the first batch left out, as above)."""
+    from gapl.envs import FEATURES
+    from gapl.grounder.model import GrounderConfig, build_grounder
+    from gapl.grounder.train import save_grounder
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-ray-collector-"))
+    recipe = _recipe()
+    setups = {"local multi_sync, 2 workers": ("collector.workers=2",),
+              "ray, 2 actors": ("collector.backend=ray", "collector.workers=2"),
+              "ray, 1 actor": ("collector.backend=ray", "collector.workers=1")}
+    rows = []
+    for scenario in a.scenarios:
+        ckpt = tmp / f"g-{scenario}.pt"
+        save_grounder(ckpt, build_grounder(GrounderConfig()), {"scenario": scenario, "features": list(FEATURES)})
+        for preset in a.presets:
+            r = {}
+            for name, overrides in setups.items():
+                r[name] = train_fps(recipe, scenario, preset, "multi_sync", a.frames, tmp, ckpt, *overrides)
+                print(f"{scenario} {preset} {name}: {r[name][0]:.1f} frames/s (start-up + first batch "
+                      f"{r[name][1]:.1f} s)", flush=True)
+            rows.append((scenario, preset, r))
+    load = os.getloadavg()
+    print(f"\n{a.frames} training frames per run, 4 envs, 256 frames per batch; load average at the end "
+          f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1/5/15 min) on {os.cpu_count()} cores\n")
+    print("| scenario | preset | local multi_sync, 2 workers | ray, 2 actors | ray, 1 actor | ray 2 / local | "
+          "ray 2 / ray 1 | start-up + 1st batch (local / ray 2) |\n|---|---|---|---|---|---|---|---|")
+    for scenario, preset, r in rows:
+        lo, r2, r1 = (r[k][0] for k in setups)
+        print(f"| {scenario} | {preset} | {lo:.1f} | {r2:.1f} | {r1:.1f} | {r2 / lo:.2f}x | {r2 / r1:.2f}x | "
+              f"{r['local multi_sync, 2 workers'][1]:.1f} s / {r['ray, 2 actors'][1]:.1f} s |")
 
 
 if __name__ == "__main__":

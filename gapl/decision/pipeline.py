@@ -20,7 +20,7 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-from gapl.config import option
+from gapl.config import ConfigError, option
 from gapl.decision.utility import DISTILLER_ALPHA, SHAPED_REWARD_WEIGHTS
 
 
@@ -226,6 +226,8 @@ def make_gapl_env_from_config(cfg, grounder_checkpoint, distiller, reward_norm, 
 
 COLLECTOR_KINDS = ("multi_sync", "single")
 """``collector.kind`` of the main job (see :class:`TrainingCollection`)."""
+COLLECTOR_BACKENDS = ("local", "ray")
+"""``collector.backend`` of the main job: where the collector's workers run (see :class:`TrainingCollection`)."""
 
 
 @dataclass(frozen=True)
@@ -239,13 +241,37 @@ class CollectorConfig:
                        "a policy copy synced every batch, distiller + shaped reward in the main process (fastest "
                        "here, docs/benchmarks.md) | single: one Collector over ParallelEnv(num_envs), the whole stack "
                        "in the main process (needed for llm.max_calls / llm.max_cost_usd)", choices=COLLECTOR_KINDS)
-    workers: int = option(2, "most multi_sync worker processes: the largest divisor of ppo.num_envs up to it (each "
-                          "worker steps the same number of envs); unused by single", min=1, max=64)
+    workers: int = option(2, "most worker processes (multi_sync) or Ray actors (backend=ray): the largest divisor "
+                          "of ppo.num_envs up to it (each worker steps the same number of envs); unused by single",
+                          min=1, max=64)
+    backend: str = option("local", "local: the `kind` collector in processes of this machine | ray: TorchRL's "
+                          "RayCollector, the multi_sync layout on Ray actors (1 CPU each; an embedded Ray on this "
+                          "machine or the cluster at `address`): each actor steps num_envs/workers envs with the "
+                          "env-side stages, receives the policy's weights before every batch, and the batches of "
+                          "all actors are stacked (sync)", choices=COLLECTOR_BACKENDS)
+    address: str | None = option(None, "backend=ray: null starts an embedded Ray on this machine with `workers` "
+                                 "CPUs (stopped at the end); auto | ray://host:port | host:port joins that running "
+                                 "cluster (every node needs this Python environment and the grounder checkpoint's "
+                                 "path; see gapl.experiments.ray_cluster)")
+    connect_timeout_s: float = option(30.0, "backend=ray: seconds the cluster at `address` has to answer before the "
+                                      "run stops with an error naming collector.address", min=1.0, max=600.0)
 
     def __post_init__(self):
         from gapl.config import check_config
 
         check_config(self, "collector")
+
+    def check(self) -> None:
+        if self.backend == "ray" and self.kind != "multi_sync":
+            raise ConfigError(f"collector.backend=ray runs the multi_sync layout on Ray actors; collector.kind="
+                              f"{self.kind!r} is local only: allowed with backend=ray: collector.kind=multi_sync")
+        if self.address is not None:
+            if self.backend != "ray":
+                raise ConfigError(f"collector.address={self.address!r} needs collector.backend=ray (the local "
+                                  "backend starts no Ray); allowed: collector.backend=ray, or collector.address=null")
+            from gapl.experiments.ray_cluster import address_target
+
+            address_target(self.address, "collector.address")
 
     def workers_for(self, num_envs: int) -> int:
         """The worker processes ``multi_sync`` starts for ``num_envs`` envs: the largest divisor of
@@ -320,14 +346,18 @@ def _counter_fields() -> tuple[str, ...]:
 
 
 class _WorkerEnv:
-    """Picklable factory of one ``multi_sync`` worker's env: ``SerialEnv`` of its envs + the env-side
-    stages; its LLM evaluator writes its counters into row ``row`` of the float64 memmap ``counters``
-    after every ``evaluate`` (the main process adds them up between batches, when workers are idle)."""
+    """Picklable factory of one worker's env (``multi_sync`` process or ``backend=ray`` actor):
+    ``SerialEnv`` of its envs + the env-side stages, with its own LLM evaluator when ``llm`` is true.
+    ``multi_sync`` passes ``counters``: the evaluator writes its counters into row ``row`` of that
+    float64 memmap after every ``evaluate`` (the main process adds them up between batches, when
+    workers are idle); a Ray actor's counters are read from its env instead (``counters=None``:
+    :meth:`TrainingCollection._gather_counters`)."""
 
     def __init__(self, cfg, grounder_checkpoint, num_envs: int, seed: int | None,
-                 counters: str | None, row: int, n_rows: int):
+                 counters: str | None, row: int, n_rows: int, llm: bool | None = None):
         self.cfg, self.grounder_checkpoint, self.num_envs, self.seed = cfg, grounder_checkpoint, num_envs, seed
         self.counters, self.row, self.n_rows = counters, row, n_rows
+        self.llm = counters is not None if llm is None else llm
 
     def __call__(self):
         import dataclasses
@@ -335,12 +365,13 @@ class _WorkerEnv:
         import numpy as np
 
         evaluator = None
-        if self.counters is not None:
+        if self.llm:
             from gapl.llm.evaluator import LLMEffectEvaluator
 
-            table = np.memmap(self.counters, dtype=np.float64, mode="r+", shape=(self.n_rows, len(_counter_fields())))
             # the failure-ratio check runs in the main process over each batch's states (TrainingCollection)
             evaluator = LLMEffectEvaluator(dataclasses.replace(self.cfg.llm, max_failure_ratio=1.0))
+        if self.counters is not None:
+            table = np.memmap(self.counters, dtype=np.float64, mode="r+", shape=(self.n_rows, len(_counter_fields())))
             evaluate, row = evaluator.evaluate, self.row
 
             def evaluate_and_report(online_data, horizon):
@@ -357,13 +388,15 @@ class _WorkerEnv:
 
 
 class TrainingCollection:
-    """How the main job collects its training batches (``collector.kind``).
+    """How the main job collects its training batches (``collector.kind``, ``collector.backend``).
 
-    Both kinds are on-policy in the same way: a batch of ``ppo.frames_per_batch`` frames
+    All kinds are on-policy in the same way: a batch of ``ppo.frames_per_batch`` frames
     (``ppo.num_envs`` envs x ``frames_per_batch / num_envs`` steps) is collected with the current
     policy, the PPO update runs on it while no env steps, and the next batch starts from the
     updated weights (``multi_sync``: ``MultiSyncCollector(update_at_each_batch=True)`` copies the
-    weights into every worker before it is told to collect). Episodes run on across batches in both.
+    weights into every worker before it is told to collect; ``backend=ray``:
+    ``RayCollector(sync=True, update_after_each_batch=True)`` sends them to every actor). Episodes
+    run on across batches in all of them.
 
     * ``single``: ``Collector`` over :func:`make_gapl_env_from_config` (``ParallelEnv``, all stages in
       the main process; one pipe round trip per step and env).
@@ -374,6 +407,11 @@ class TrainingCollection:
       distiller being trained and on ``Nor(r_env)``'s running statistics) run in the main process
       on each batch (:class:`RewardStages`). The LLM counters of the workers are added to the main
       evaluator's after each batch; ``llm.max_failure_ratio`` is checked then, over the batch's states.
+    * ``backend=ray``: the ``multi_sync`` layout with Ray actors as workers (TorchRL's
+      ``RayCollector``, one ``Collector`` per actor, 1 CPU each), on an embedded Ray or a cluster
+      (``collector.address``); the actors' LLM counters are read from their envs after each batch
+      (``get_distant_attr``). The env-side stages run in the actors (next to the envs, one transfer
+      per batch) and the reward side here, as for ``multi_sync``.
 
     Attributes:
         env: an env with the training specs (``single``: the training env itself).
@@ -384,10 +422,12 @@ class TrainingCollection:
         cfg = run_config(cfg)
         collector = collector if collector is not None else cfg.collector
         self.cfg, self.kind, self.evaluator = cfg, collector.kind, evaluator
+        self.backend, self._collector_cfg = collector.backend, collector
         self.num_envs = cfg.ppo.num_envs
         self.workers = collector.workers_for(self.num_envs)
         self._collector = None
         self._counters_path = None
+        self._ray = contextlib.ExitStack()
         self.reward_stages = None
         if self.kind == "single":
             self.env = make_gapl_env_from_config(cfg, grounder_checkpoint, distiller, reward_norm, evaluator,
@@ -398,15 +438,16 @@ class TrainingCollection:
         import numpy as np
 
         if evaluator is not None:
-            fd, self._counters_path = tempfile.mkstemp(prefix="gapl-llm-counters-", suffix=".f64")
-            os.close(fd)
-            np.memmap(self._counters_path, dtype=np.float64, mode="w+",
-                      shape=(self.workers, len(_counter_fields()))).flush()
             self._base = {f: getattr(evaluator.counters, f) for f in _counter_fields()}
+            if self.backend == "local":
+                fd, self._counters_path = tempfile.mkstemp(prefix="gapl-llm-counters-", suffix=".f64")
+                os.close(fd)
+                np.memmap(self._counters_path, dtype=np.float64, mode="w+",
+                          shape=(self.workers, len(_counter_fields()))).flush()
         per = self.num_envs // self.workers
         self._factories = [
             _WorkerEnv(cfg, grounder_checkpoint, per, None if seed is None else seed + 10_007 * i,
-                       self._counters_path, i, self.workers) for i in range(self.workers)]
+                       self._counters_path, i, self.workers, llm=evaluator is not None) for i in range(self.workers)]
         # the specs (policy construction) from one env of the env side, built here and never stepped
         self.env = make_gapl_env_from_config(cfg, grounder_checkpoint, None, None, evaluator, num_envs=1,
                                              seed=None, batched="serial", reward_stages=False)
@@ -426,6 +467,9 @@ class TrainingCollection:
 
             self._collector = Collector(self.env, policy, frames_per_batch=frames_per_batch,
                                         total_frames=total_frames, auto_register_policy_transforms=False)
+        elif self.backend == "ray":
+            self.env.close()
+            self._collector = self._ray_collector(policy, frames_per_batch, total_frames)
         else:
             from torchrl.collectors import MultiSyncCollector
 
@@ -435,11 +479,34 @@ class TrainingCollection:
                                                  auto_register_policy_transforms=False)
         return self._collector
 
+    def _ray_collector(self, policy, frames_per_batch: int, total_frames: int):
+        """``RayCollector``: ``workers`` remote ``Collector`` actors of ``frames_per_batch / workers`` frames
+        each, on the Ray that :func:`gapl.experiments.ray_cluster.connect` started or joined."""
+        import ray
+        from torchrl.collectors import Collector
+        from torchrl.collectors.distributed import RayCollector
+
+        from gapl.experiments.ray_cluster import ClusterConfig, connect
+
+        c = self._collector_cfg
+        if not ray.is_initialized():  # else: the caller's Ray (e.g. inside a Ray task), left running
+            self._ray.enter_context(connect(ClusterConfig(address=c.address, connect_timeout_s=c.connect_timeout_s),
+                                            self.workers, prefix="collector"))
+        collector = RayCollector(self._factories, policy, collector_class=Collector, sync=True,
+                                 update_after_each_batch=True, frames_per_batch=frames_per_batch,
+                                 total_frames=total_frames, remote_configs={"num_cpus": 1, "num_gpus": 0},
+                                 collector_kwargs={"auto_register_policy_transforms": False})
+        collector.update_policy_weights_()  # connect the weight sync now (the first batch sends them again)
+        return collector
+
     def postprocess(self, batch):
-        """The batch as training reads it: reward stages applied, LLM counters gathered (``multi_sync``)."""
+        """The batch as training reads it: reward stages applied, LLM counters gathered (``multi_sync``,
+        ``backend=ray``)."""
         if self.kind == "single":
             return batch
-        if batch.ndim == 1:  # one env per worker: [workers * T], each worker's steps in a row
+        if tuple(batch.shape[:1]) != (self.num_envs,) or batch.ndim != 2:
+            # multi_sync, one env per worker: [workers * T], each worker's steps in a row;
+            # backend=ray: [workers, envs per worker, T] (or [workers, T]), stacked
             batch = batch.reshape(self.num_envs, -1)
         if self.reward_stages is not None:
             batch = self.reward_stages(batch)
@@ -455,7 +522,12 @@ class TrainingCollection:
     def _gather_counters(self) -> None:
         import numpy as np
 
-        table = np.fromfile(self._counters_path, dtype=np.float64).reshape(self.workers, len(_counter_fields()))
+        if self.backend == "ray":  # the LLM stage is the env's first transform (make_gapl_env)
+            rows = self._collector.get_distant_attr("env.transform[0].counters")
+            table = np.array([[float(getattr(c, f)) for f in _counter_fields()] for c in rows], dtype=np.float64)
+        else:
+            table = np.fromfile(self._counters_path, dtype=np.float64).reshape(self.workers,
+                                                                               len(_counter_fields()))
         counters, budget = self.evaluator.counters, getattr(self.evaluator, "budget", None)
         calls, cost = counters.calls, counters.cost_usd
         for j, f in enumerate(_counter_fields()):
@@ -470,12 +542,15 @@ class TrainingCollection:
         return self._collector is None and self.env.is_closed
 
     def close(self) -> None:
-        """Shut the collector (and its workers) down and close the envs; idempotent."""
+        """Shut the collector (and its workers) down, close the envs and stop an embedded Ray; idempotent."""
         if self._collector is not None:
+            if self.backend == "ray" and self.evaluator is not None and self._collector.remote_collectors:
+                self._gather_counters()  # the actors' last counts (after the last batch they are final)
             self._collector.shutdown()
-            self._collector = None
-            if self.kind == "multi_sync" and self.evaluator is not None:
+            if self.backend == "local" and self.kind == "multi_sync" and self.evaluator is not None:
                 self._gather_counters()
+            self._collector = None
+        self._ray.close()
         if not self.env.is_closed:
             self.env.close()
         if self._counters_path is not None:

@@ -629,6 +629,11 @@ def run(cfg: dict | TrainRunConfig) -> dict:
         from gapl.llm.evaluator import check_provider
 
         check_provider(cfg.llm)
+    if cfg.collector.backend == "ray" and cfg.collector.address is not None:  # the cluster answers, before any work
+        from gapl.experiments.ray_cluster import ClusterConfig, probe
+
+        probe(ClusterConfig(address=cfg.collector.address, connect_timeout_s=cfg.collector.connect_timeout_s),
+              prefix="collector")
     out = Path(cfg.out)
     lock = lock_run_dir(out)
     try:

@@ -1,5 +1,7 @@
 """Ray for the paper's cells: where they run (:class:`ClusterConfig`, :func:`connect`) and how long a
-plan takes on a cluster (:func:`cluster_estimate`).
+plan takes on a cluster (:func:`cluster_estimate`). The main job's ``collector.backend=ray``
+(:class:`gapl.decision.pipeline.TrainingCollection`) connects through the same :func:`connect`, its
+messages naming ``collector.address``.
 
 With no ``cluster.address``, :func:`connect` starts an embedded Ray on this machine (``workers``
 CPUs, no dashboard, everything on loopback) and stops it at the end; ``cluster.address=auto``,
@@ -73,14 +75,15 @@ class ClusterConfig:
         return self.cpus_per_node or os.cpu_count() or 1
 
 
-def address_target(address: str) -> tuple[str, str | None, int | None]:
-    """``(form, host, port)`` of a ``cluster.address``: form ``auto``, ``client`` or ``gcs``."""
+def address_target(address: str, field: str = "cluster.address") -> tuple[str, str | None, int | None]:
+    """``(form, host, port)`` of a Ray address (the config field ``field``): form ``auto``, ``client``
+    or ``gcs``."""
     if address == "auto":
         return "auto", None, None
     rest, form = (address[len("ray://"):], "client") if address.startswith("ray://") else (address, "gcs")
     m = _HOST_PORT.match(rest)
     if not m or not 0 < int(m["port"]) < 65536:
-        raise ConfigError(f"cluster.address={address!r} is not a Ray address; allowed values: "
+        raise ConfigError(f"{field}={address!r} is not a Ray address; allowed values: "
                           f"{list(ADDRESS_FORMS)}")
     return form, m["host"].strip("[]"), int(m["port"])
 
@@ -93,11 +96,12 @@ print("GAPL_PROBE " + json.dumps({"nodes": len(nodes), "cpus": [n["Resources"].g
 """
 
 
-def probe(cluster: ClusterConfig) -> dict[str, Any]:
+def probe(cluster: ClusterConfig, prefix: str = "cluster") -> dict[str, Any]:
     """Check that a Ray cluster answers at ``cluster.address`` within ``cluster.connect_timeout_s``:
-    ``{"nodes": n, "cpus": [per alive node]}``; else :class:`ConfigError` naming ``cluster.address``."""
-    form, host, port = address_target(cluster.address)
-    where = f"cluster.address={cluster.address!r}"
+    ``{"nodes": n, "cpus": [per alive node]}``; else :class:`ConfigError` naming ``<prefix>.address``
+    (``prefix``: the config section the two fields are read from)."""
+    form, host, port = address_target(cluster.address, f"{prefix}.address")
+    where = f"{prefix}.address={cluster.address!r}"
     if host is not None:
         try:
             with socket.create_connection((host, port), timeout=min(5.0, cluster.connect_timeout_s)):
@@ -110,7 +114,7 @@ def probe(cluster: ClusterConfig) -> dict[str, Any]:
         res = subprocess.run([sys.executable, "-c", _PROBE, cluster.address], capture_output=True, text=True,
                              timeout=cluster.connect_timeout_s)
     except subprocess.TimeoutExpired:
-        raise ConfigError(f"{where}: no Ray cluster answered within cluster.connect_timeout_s="
+        raise ConfigError(f"{where}: no Ray cluster answered within {prefix}.connect_timeout_s="
                           f"{cluster.connect_timeout_s:g} s (is it a Ray head's address? with token "
                           "authentication, RAY_AUTH_MODE=token and the cluster's token must be set)") from None
     line = next((ln for ln in res.stdout.splitlines() if ln.startswith("GAPL_PROBE ")), None)
@@ -121,11 +125,12 @@ def probe(cluster: ClusterConfig) -> dict[str, Any]:
 
 
 @contextlib.contextmanager
-def connect(cluster: ClusterConfig, workers: int) -> Iterator[dict[str, Any]]:
+def connect(cluster: ClusterConfig, workers: int, prefix: str = "cluster") -> Iterator[dict[str, Any]]:
     """Ray for the cells, shut down on exit: embedded (``workers`` CPUs) or the cluster at
-    ``cluster.address`` (:func:`probe` first). Yields ``{"address", "nodes", "max_node_cpus", "cpus"}``."""
+    ``cluster.address`` (:func:`probe` first; its errors name ``<prefix>.address``). Yields
+    ``{"address", "nodes", "max_node_cpus", "cpus"}``."""
     if not cluster.embedded:
-        probe(cluster)
+        probe(cluster, prefix)
     import ray
 
     if cluster.embedded:

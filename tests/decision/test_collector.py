@@ -1,5 +1,6 @@
-"""collector.kind=multi_sync (gapl.decision.pipeline.TrainingCollection): the same batches, rewards and counters as
-the in-process stack, the current policy in every batch, checkpoints and resume; batched cache writes."""
+"""collector.kind=multi_sync and collector.backend=ray (gapl.decision.pipeline.TrainingCollection): the same
+batches, rewards and counters as the in-process stack, the current policy in every batch, checkpoints and resume;
+batched cache writes."""
 
 import json
 import os
@@ -83,15 +84,17 @@ def test_reward_stages_in_main_process_equal_the_in_env_stack(tmp_path):
     assert float(norms[1]["count"]) == 90
 
 
-def test_multi_sync_batches_come_from_the_current_policy(tmp_path):
-    """Frames per batch as asked, [num_envs, T] batches, and the weights of the update before each batch."""
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_multi_sync_batches_come_from_the_current_policy(tmp_path, backend):
+    """Frames per batch as asked, [num_envs, T] batches, and the weights of the update before each batch;
+    ``backend=ray``: the same from two actors of TorchRL's RayCollector on an embedded Ray (stopped after)."""
     from gapl.decision.pipeline import CollectorConfig, TrainingCollection
     from gapl.decision.policy import make_actor_critic
     from gapl.decision.utility import Distiller, RunningNorm
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
 
     ckpt = _grounder(tmp_path)
-    cfg = _cfg(kind="multi_sync", workers=2)
+    cfg = _cfg(kind="multi_sync", workers=2, backend=backend)
     from gapl.grounder.train import load_grounder
 
     g, _ = load_grounder(ckpt)
@@ -121,6 +124,10 @@ def test_multi_sync_batches_come_from_the_current_policy(tmp_path):
     # the workers' LLM counters reached the main evaluator: every state once (resets, steps)
     c = ev.counters
     assert c.steps >= 2 + 48 and c.calls == c.cache_misses == c.steps and c.fallbacks == 0
+    if backend == "ray":
+        import ray
+
+        assert not ray.is_initialized()  # the embedded Ray the collection started is stopped
 
 
 def test_batched_cache_writes_keep_lookups_and_counters_exact(tmp_path):
@@ -213,8 +220,14 @@ def test_multi_sync_run_killed_then_resumed(tmp_path):
 
 @pytest.mark.parametrize("override,match", [("collector.kind=async", "collector.kind='async'"),
                                             ("collector.workers=0", "collector.workers=0"),
+                                            ("collector.backend=spark", "collector.backend='spark'"),
+                                            ("collector.backend=ray collector.kind=single",
+                                             "collector.kind='single' is local only"),
+                                            ("collector.address=auto", "needs collector.backend=ray"),
+                                            ("collector.backend=ray collector.address=nowhere",
+                                             "collector.address='nowhere' is not a Ray address"),
                                             ("+collector.speed=1", "unknown key(s) ['speed']")])
 def test_bad_collector_config_fails_before_work(tmp_path, override, match):
-    res = subprocess.run(_tiny(tmp_path, override), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(_tiny(tmp_path, *override.split()), cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 2 and match in res.stderr
     assert not (tmp_path / "wu").exists()

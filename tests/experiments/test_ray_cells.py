@@ -1,4 +1,5 @@
-"""gapl.experiments.runner and ray_cluster: the paper's cells as Ray tasks (real Ray, no mocks).
+"""gapl.experiments.runner and ray_cluster: the paper's cells as Ray tasks, and the main job's
+``collector.backend=ray`` on the same cluster (real Ray, no mocks).
 
 The cluster tests start a real two-node Ray cluster on loopback addresses (two ``ray start --block``
 processes with one CPU each, token authentication, a free port), run a tiny plan through
@@ -143,9 +144,10 @@ def test_a_port_that_is_not_ray_fails_within_the_timeout(tmp_path):
 # ------------------------------------------------------------------------- the two-node cluster
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def two_node_cluster():
-    """A head (127.0.0.2) and a worker node (127.0.0.3), one CPU each, token authentication."""
+    """A head (127.0.0.2) and a worker node (127.0.0.3), one CPU each, token authentication; started
+    once for this module's cluster tests (the subprocesses they start get its ``env``)."""
     env = dict(os.environ, RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=secrets.token_hex(32), RAY_USAGE_STATS_ENABLED="0")
     port = free_port("127.0.0.2")
     temp = tempfile.mkdtemp(prefix="rayt", dir="/tmp")  # short: Ray's socket paths live under it
@@ -172,13 +174,15 @@ def two_node_cluster():
         start([f"--address={address}", "--node-ip-address=127.0.0.3"], "worker")
         cfg = ClusterConfig(address=address, connect_timeout_s=60)
         os.environ.update({k: env[k] for k in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN")})  # for probe's subprocess
-        while ray_cluster.probe(cfg)["nodes"] < 2:
-            assert time.time() < deadline and procs[1].poll() is None, (logs / "worker.log").read_text()[-3000:]
-            time.sleep(1.0)
+        try:
+            while ray_cluster.probe(cfg)["nodes"] < 2:
+                assert time.time() < deadline and procs[1].poll() is None, (logs / "worker.log").read_text()[-3000:]
+                time.sleep(1.0)
+        finally:
+            for k in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN"):
+                os.environ.pop(k, None)
         yield address, env
     finally:
-        for k in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN"):
-            os.environ.pop(k, None)
         for p in reversed(procs):  # the ray start process and everything it started (its session)
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGTERM)
@@ -265,6 +269,48 @@ def test_cells_on_a_two_node_cluster_survive_a_killed_worker_and_equal_the_embed
     wa = torch.load(emb / train_dir.relative_to(clu) / "checkpoint.pt", weights_only=False)["actor"]
     wb = torch.load(train_dir / "checkpoint.pt", weights_only=False)["actor"]
     assert {k: v.shape for k, v in wa.items()} == {k: v.shape for k, v in wb.items()}
+
+
+def tiny_training(root: Path, *extra: str) -> list[str]:
+    """A tiny main job with ``collector.backend=ray`` (2 actors of 1 env each)."""
+    return [sys.executable, str(ROOT / "recipes" / "gapl_ppo.py"), "scenario=merge", f"out={root / 'run'}",
+            "warmup.samples=40", "warmup.workers=1", f"warmup.out={root / 'wu'}", f"grounder.out={root / 'g'}",
+            "grounder.max_epochs=2", "ppo.num_envs=2", "ppo.frames_per_batch=32", "ppo.minibatch=16", "ppo.epochs=1",
+            "eval.episodes=0", f"llm.cache_path={root / 'c.sqlite'}", "progress=false", "env.vehicles_count=5",
+            "ppo.d_model=16", "collector.backend=ray", "collector.workers=2", "ppo.total_frames=64",
+            "checkpoint_every=1", *extra]
+
+
+def test_training_with_the_ray_collector_on_a_two_node_cluster(tmp_path, two_node_cluster):
+    """``collector.backend=ray`` on the cluster: its 2 one-CPU actors need both nodes (one CPU each), and
+    the run gives the frames asked, every LLM state counted once and a loadable checkpoint."""
+    from torchrl.data import Categorical
+
+    from gapl.decision.policy import make_actor_critic
+
+    address, env = two_node_cluster
+    res = subprocess.run(tiny_training(tmp_path, f"collector.address={address}"), cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    history = json.loads((tmp_path / "run" / "history.json").read_text())
+    assert summary["frames"] == 64 and [h["frames"] for h in history] == [32, 64]
+    llm = summary["llm_train"]  # the 2 first resets, the 64 steps, one reset per finished episode
+    assert llm["steps"] == 2 + 64 + sum(h["episodes"] for h in history) and llm["calls"] == llm["cache_misses"]
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert state["frames"] == 64 and state["batch"] == 2
+    actor, _ = make_actor_critic(Categorical(5), 4, 5, 5, d_model=16)
+    actor(__import__("tensordict").TensorDict({"observation_stack": torch.zeros(4, 5, 5)}, []))
+    actor.load_state_dict(state["actor"])
+
+
+def test_an_unreachable_collector_address_fails_fast_naming_it(tmp_path):
+    t0 = time.time()
+    res = subprocess.run(tiny_training(tmp_path, f"collector.address=127.0.0.2:{free_port('127.0.0.2')}"), cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    took = time.time() - t0
+    assert res.returncode == 2 and "collector.address='127.0.0.2:" in res.stderr and "nothing answers" in res.stderr
+    assert took < 45 and not (tmp_path / "wu").exists()  # before the warm-up
 
 
 def test_ctrl_c_cancels_the_cells_stops_ray_and_keeps_the_finished_ones(tmp_path):
