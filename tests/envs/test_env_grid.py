@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from gapl.config import ConfigError
 from gapl.envs import make_env, make_gym_env
@@ -76,6 +77,7 @@ def test_the_draws_are_a_function_of_the_seed():
 
 def test_torchrl_env_carries_the_cell_and_logs_it_per_episode():
     env = make_env("highway", vehicles_count=5, grid={"lanes_count": [2, 4]}, seed=3, duration=3)
+    torch.manual_seed(0)  # rollout's random actions come from torch's RNG: the same actions both times
     td = env.rollout(14, break_when_any_done=False)
     assert td["observation"].shape == (14, 5, 5)
     assert td["next", "grid_lanes_count"].dtype.is_floating_point is False
@@ -84,6 +86,7 @@ def test_torchrl_env_carries_the_cell_and_logs_it_per_episode():
     assert all(c["lanes_count"] == (2, 4)[c["grid_cell"]] and c["vehicles_density"] == 1.0 for c in per_episode)
     # the same seed gives the same cells
     again = make_env("highway", vehicles_count=5, grid={"lanes_count": [2, 4]}, seed=3, duration=3)
+    torch.manual_seed(0)
     assert finished_episode_cells(again.rollout(14, break_when_any_done=False)) == per_episode
     env.close()
     again.close()
