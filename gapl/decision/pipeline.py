@@ -354,10 +354,9 @@ class _WorkerEnv:
     :meth:`TrainingCollection._gather_counters`)."""
 
     def __init__(self, cfg, grounder_checkpoint, num_envs: int, seed: int | None,
-                 counters: str | None, row: int, n_rows: int, llm: bool | None = None):
+                 counters: str | None, row: int, n_rows: int, llm: bool):
         self.cfg, self.grounder_checkpoint, self.num_envs, self.seed = cfg, grounder_checkpoint, num_envs, seed
-        self.counters, self.row, self.n_rows = counters, row, n_rows
-        self.llm = counters is not None if llm is None else llm
+        self.counters, self.row, self.n_rows, self.llm = counters, row, n_rows, llm
 
     def __call__(self):
         import dataclasses

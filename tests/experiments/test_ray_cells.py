@@ -272,13 +272,10 @@ def test_cells_on_a_two_node_cluster_survive_a_killed_worker_and_equal_the_embed
 
 
 def tiny_training(root: Path, *extra: str) -> list[str]:
-    """A tiny main job with ``collector.backend=ray`` (2 actors of 1 env each)."""
-    return [sys.executable, str(ROOT / "recipes" / "gapl_ppo.py"), "scenario=merge", f"out={root / 'run'}",
-            "warmup.samples=40", "warmup.workers=1", f"warmup.out={root / 'wu'}", f"grounder.out={root / 'g'}",
-            "grounder.max_epochs=2", "ppo.num_envs=2", "ppo.frames_per_batch=32", "ppo.minibatch=16", "ppo.epochs=1",
-            "eval.episodes=0", f"llm.cache_path={root / 'c.sqlite'}", "progress=false", "env.vehicles_count=5",
-            "ppo.d_model=16", "collector.backend=ray", "collector.workers=2", "ppo.total_frames=64",
-            "checkpoint_every=1", *extra]
+    """The tiny main job of tests/decision/test_collector.py with ``collector.backend=ray`` (2 actors of 1 env each)."""
+    from decision.test_collector import _tiny
+
+    return _tiny(root, "collector.backend=ray", "ppo.total_frames=64", "checkpoint_every=1", *extra)
 
 
 def test_training_with_the_ray_collector_on_a_two_node_cluster(tmp_path, two_node_cluster):
