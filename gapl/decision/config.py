@@ -31,6 +31,7 @@ from typing import Any
 from gapl.config import ConfigError, check_config, from_mapping, interpolate, option, to_mapping
 from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM, PRESETS, CollectorConfig, Preset
 from gapl.decision.utility import DISTILLER_ALPHA, ENV_REWARD_NORMS, SHAPED_REWARD_WEIGHTS, UTILITY_BASELINES
+from gapl.effects.rollouts import CONTINUATIONS
 from gapl.effects.warmup import WarmupConfig
 from gapl.grounder.train import TrainConfig
 from gapl.llm.evaluator import LLMConfig
@@ -66,6 +67,9 @@ class WarmupStage:
                           "docs/advice.md)", min=1)
     horizon: int = option(WarmupConfig.horizon, "L, decision steps per rollout (also the LLM prompt's horizon)")
     num_rollouts: int = option(WarmupConfig.num_rollouts, "K, rollouts per (state, action)")
+    continuation: str = option(WarmupConfig.continuation, "after a rollout's first step: repeat the action (the "
+                               "paper) | idm_mobil (an IDM/MOBIL driver drives on; gapl.effects.rollouts)",
+                               choices=CONTINUATIONS)
     workers: int = option(WarmupConfig.workers, "worker processes (1: in this process)", min=1, max=64)
     out: str = option("artifacts/warmup/${scenario}-n${env.vehicles_count}", "the dataset's directory (reused when "
                       "its config matches)")
@@ -75,7 +79,7 @@ class WarmupStage:
         knobs = dict(env.knobs) if env.grid is None else {**env.knobs, "grid": dict(env.grid)}
         return WarmupConfig(scenario=scenario, samples=self.samples, horizon=self.horizon,
                             num_rollouts=self.num_rollouts, vehicles_count=env.vehicles_count, env=knobs,
-                            workers=self.workers, seed=0, out=self.out)
+                            workers=self.workers, seed=0, out=self.out, continuation=self.continuation)
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,16 @@
 """Stochastic simulator rollouts: the grounder's targets o^SIM (paper Eq. GRO four).
 
-From a live env state and an action ``a``: clone the state, perturb the other vehicles, repeat
-``a`` for ``L`` decision steps, aggregate the instantaneous effects (:mod:`gapl.effects.functions`), and do
-this ``K`` times. The source env is never touched.
+From a live env state and an action ``a``: clone the state, perturb the other vehicles, drive ``L``
+decision steps, aggregate the instantaneous effects (:mod:`gapl.effects.functions`), and do this ``K``
+times. The source env is never touched.
+
+What the ego does after the first step (``RolloutConfig.continuation``, :data:`CONTINUATIONS`):
+
+* ``repeat`` (the default, the paper's reading): ``a`` is repeated for all ``L`` steps, so the
+  effects are those of holding the decision (ten SLOWER steps, ten lane changes);
+* ``idm_mobil``: ``a`` is executed once, then highway-env's IDM/MOBIL driver
+  (:class:`gapl.evaluation.planners.IDMMobilPlanner`) decides the other ``L - 1`` steps, so the
+  effects are those of taking ``a`` now and then driving on as an ordinary driver would.
 
 Perturbation ``xi`` (the other drivers' unobserved behaviour), per clone:
 
@@ -39,6 +47,10 @@ from gapl.effects.functions import N_EFFECTS, aggregate_effects, ego_control, st
 ROLLOUT_LENGTHS = (8, 10, 12, 16)
 """The paper's rollout lengths L (Appendix A, Fig. 3). Others are accepted if positive."""
 
+CONTINUATIONS = ("repeat", "idm_mobil")
+"""What the ego does after a rollout's first step (module docstring): ``repeat`` the action (the
+paper) or let ``idm_mobil`` drive on."""
+
 
 @dataclass(frozen=True)
 class RolloutConfig:
@@ -54,6 +66,8 @@ class RolloutConfig:
             numbers). Each action's effects keep their distribution; the *differences* between
             the actions of a state, which decide the advice, lose the noise of independent draws
             of the other drivers. ``False`` draws independent seeds per action.
+        continuation: after the first step, ``repeat`` the action (the paper) or let the ``idm_mobil``
+            driver decide (:data:`CONTINUATIONS`).
     """
 
     horizon: int = 10
@@ -62,6 +76,7 @@ class RolloutConfig:
     perturb: bool = True
     speed_jitter: float = 0.1
     common_seeds: bool = False
+    continuation: str = "repeat"
 
     def __post_init__(self):
         check_int("horizon", self.horizon, min_value=1, max_value=1000)
@@ -70,6 +85,7 @@ class RolloutConfig:
         check_choice("perturb", self.perturb, (True, False))
         check_float("speed_jitter", self.speed_jitter, min_value=0.0, max_value=0.5)
         check_choice("common_seeds", self.common_seeds, (True, False))
+        check_choice("continuation", self.continuation, CONTINUATIONS)
 
 
 def _no_observation() -> None:
@@ -98,15 +114,22 @@ def clone_env(core: Any, seed: int | None, perturb: bool = True, speed_jitter: f
 
 def rollout_once(core: Any, action: int, config: RolloutConfig, seed: int | None,
                  stats: dict[str, int] | None = None) -> np.ndarray:
-    """One stochastic rollout of ``action`` repeated ``config.horizon`` times: a 4-vector.
+    """One stochastic rollout of ``action`` over ``config.horizon`` decision steps: a 4-vector.
 
+    The first step executes ``action``; the others repeat it or follow ``config.continuation``'s driver.
     ``stats["steps"]``, if given, is increased by the number of decision steps executed.
     """
     clone = clone_env(core, seed, config.perturb, config.speed_jitter)
+    driver = None
+    if config.continuation == "idm_mobil":
+        from gapl.evaluation.planners import IDMMobilPlanner
+
+        driver = IDMMobilPlanner()
     prev_acc, prev_steer = ego_control(clone.vehicle)
     steps = []
-    for _ in range(config.horizon):
-        _, reward, terminated, _, _ = clone.step(action)
+    for step in range(config.horizon):
+        executed = action if driver is None or step == 0 else driver.act(clone, None, {})
+        _, reward, terminated, _, _ = clone.step(executed)
         acc, steer = ego_control(clone.vehicle)
         steps.append(step_effects(reward, clone.vehicle.crashed, acc, steer, prev_acc, prev_steer))
         prev_acc, prev_steer = acc, steer

@@ -71,7 +71,7 @@ import numpy as np
 
 from gapl.actions import N_ACTIONS
 from gapl.config import ConfigError, check_choice, check_config, check_keys, option
-from gapl.effects.rollouts import RolloutConfig, simulate_effects
+from gapl.effects.rollouts import CONTINUATIONS, RolloutConfig, simulate_effects
 from gapl.io import atomic_save_npz, atomic_write_json, package_versions, remove_stale_temps
 from gapl.locks import DirLock
 
@@ -95,7 +95,7 @@ WARMUP_BEHAVIOURS = ("random", "mixed")
 (even episodes random, odd episodes highway-env's IDM/MOBIL driver with ``epsilon`` random actions:
 the states an ordinary, moving driver visits, which a random policy rarely reaches)."""
 
-_PAPER_READING = {"behaviour": "random", "epsilon": 0.2, "common_seeds": False}
+_PAPER_READING = {"behaviour": "random", "epsilon": 0.2, "common_seeds": False, "continuation": "repeat"}
 """Options beyond the paper's warm-up recipe, at the values that reproduce it: left out of a
 dataset's identity there, so a ``meta.json`` without these fields matches the paper-reading config."""
 
@@ -140,6 +140,8 @@ class WarmupConfig:
     epsilon: float = option(0.2, "behaviour=mixed: random-action chance in the IDM/MOBIL episodes", min=0.0, max=1.0)
     common_seeds: bool = option(False, "true: the 5 actions of a state share their rollouts' perturbation seeds "
                                 "(RolloutConfig)")
+    continuation: str = option("repeat", "after a rollout's first step: repeat the action (the paper) | idm_mobil "
+                               "(highway-env's IDM/MOBIL driver drives on; RolloutConfig)", choices=CONTINUATIONS)
 
     def __post_init__(self):
         check_config(self)
@@ -160,7 +162,8 @@ class WarmupConfig:
         return math.ceil(self.samples / N_ACTIONS)
 
     def rollout_config(self) -> RolloutConfig:
-        return RolloutConfig(self.horizon, self.num_rollouts, self.gamma, True, self.speed_jitter, self.common_seeds)
+        return RolloutConfig(self.horizon, self.num_rollouts, self.gamma, True, self.speed_jitter, self.common_seeds,
+                             self.continuation)
 
     def env_kwargs(self) -> dict[str, Any]:
         from gapl.envs import scenario_config

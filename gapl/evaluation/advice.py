@@ -103,6 +103,9 @@ class TruthConfig:
     """Reward discount inside a rollout."""
     speed_jitter: float = 0.1
     """Other vehicles' desired-speed perturbation (relative), as in the warm-up."""
+    continuation: str = "repeat"
+    """After a rollout's first step: ``repeat`` the action (the paper) or ``idm_mobil`` drives on
+    (:data:`gapl.effects.rollouts.CONTINUATIONS`)."""
     vehicles_count: int = 10
     """``N``, observed vehicles (ego included)."""
     env: dict[str, Any] = field(default_factory=dict)
@@ -141,6 +144,9 @@ class TruthConfig:
         check_int("truth.num_rollouts", self.num_rollouts, min_value=1, max_value=1000)
         check_float("truth.gamma", self.gamma, min_value=0.0, max_value=1.0, min_inclusive=False)
         check_float("truth.speed_jitter", self.speed_jitter, min_value=0.0, max_value=0.5)
+        from gapl.effects.rollouts import CONTINUATIONS
+
+        check_choice("truth.continuation", self.continuation, CONTINUATIONS)
         check_int("truth.vehicles_count", self.vehicles_count, min_value=2, max_value=50)
         if not isinstance(self.env, dict):
             raise ConfigError(f"truth.env={self.env!r} must be a mapping of scenario knobs (gapl.envs.scenario_config)")
@@ -166,7 +172,8 @@ class TruthConfig:
     def rollout_config(self, num_rollouts: int | None = None):
         from gapl.effects.rollouts import RolloutConfig
 
-        return RolloutConfig(self.horizon, num_rollouts or self.num_rollouts, self.gamma, True, self.speed_jitter)
+        return RolloutConfig(self.horizon, num_rollouts or self.num_rollouts, self.gamma, True, self.speed_jitter,
+                             continuation=self.continuation)
 
     def quotas(self) -> dict[str, int]:
         """States per policy: ``states`` split equally, the first policies get the remainder."""
@@ -178,6 +185,8 @@ class TruthConfig:
         d = asdict(self)
         for k in ("states", "policies", "checkpoint", "workers", "out"):
             d.pop(k)
+        if d["continuation"] == "repeat":  # the paper's reading: sets made before the option keep their identity
+            d.pop("continuation")
         return json.loads(json.dumps(d))
 
     def policy_identity(self, policy: str) -> dict[str, Any]:
@@ -567,6 +576,8 @@ def decision_metrics(pred_psi: np.ndarray, true_psi: np.ndarray) -> dict[str, An
         "spearman_states": int(ok.sum()),
         "chosen_share": {ACTION_NAMES[a]: float((chosen == a).mean()) for a in range(N_ACTIONS)},
         "best_share": {ACTION_NAMES[a]: float((best == a).mean()) for a in range(N_ACTIONS)},
+        # what the shaped reward pays on average for each action (utility_baseline=actions) if the source were the truth
+        "truth_advantage": {ACTION_NAMES[a]: float((true_psi[:, a] - true_psi.mean(1)).mean()) for a in range(N_ACTIONS)},
     }
 
 
@@ -735,7 +746,8 @@ def render_section(report: dict[str, Any]) -> str:
     lines = [f"<!-- section:{sc} -->", f"## {sc}", "",
              f"Command: `{report['command']}`", "",
              f"Truth set `{t['path']}`: {t['states']} states ({', '.join(f'{p} {n}' for p, n in t['states_per_policy'].items())}), "
-             f"episode seed base {t['seed']}, K = {t['num_rollouts']} rollouts per action, L = {t['horizon']}; "
+             f"episode seed base {t['seed']}, K = {t['num_rollouts']} rollouts per action, L = {t['horizon']}, "
+             f"continuation {t.get('continuation', 'repeat')}; "
              f"its last generation run: {t['generation_s']} s wall, {t.get('resumed_states', 'n/a')} of {t['states']} states "
              f"taken from chunks already on disk; machine: {report['machine']}. psi statistics: {report['psi_stats']}. "
              f"Report: {report['seconds']} s.", "",
@@ -766,6 +778,11 @@ def render_section(report: dict[str, Any]) -> str:
               + " |"]
     for label, res in sources.items():
         lines.append(f"| {label} | " + " | ".join(_pct(res["overall"]["chosen_share"][a]) for a in ACTION_NAMES) + " |")
+    if "truth_advantage" in base:
+        lines += ["", "Mean over states of the truth's `psi(a) - mean_b psi(b)`: what the shaped reward "
+                  "(`decision.utility_baseline=actions`) pays on average for each action under perfect advice:", "",
+                  "| | " + " | ".join(ACTION_NAMES) + " |", "|---|" + "---|" * N_ACTIONS,
+                  "| truth | " + " | ".join(f"{base['truth_advantage'][a]:+.2f}" for a in ACTION_NAMES) + " |"]
     lines += ["", "Per-effect error over (state, action) pairs (MAE / R²):", "",
               "| source | " + " | ".join(EFFECT_NAMES) + " |", "|---|" + "---|" * N_EFFECTS]
     for label, res in sources.items():

@@ -74,6 +74,8 @@ class PlannerOptions:
             usefulness probabilities.
         max_reflections: reflections kept in Reflexion's prompt (oldest dropped first).
         greedy_source: whose effects ``greedy`` scores by psi: ``grounder`` or ``llm``.
+        continuation: after a ``rollout`` candidate's first step, ``repeat`` it (the paper) or let
+            ``idm_mobil`` drive on (:data:`gapl.effects.rollouts.CONTINUATIONS`).
     """
 
     horizon: int = 10
@@ -82,6 +84,7 @@ class PlannerOptions:
     saycan_temperature: float = 1.0
     max_reflections: int = 3
     greedy_source: str = "grounder"
+    continuation: str = "repeat"
 
     def __post_init__(self):
         check_int("planner_options.horizon", self.horizon, min_value=1, max_value=100)
@@ -91,6 +94,9 @@ class PlannerOptions:
                     min_inclusive=False)
         check_int("planner_options.max_reflections", self.max_reflections, min_value=0, max_value=20)
         check_choice("planner_options.greedy_source", self.greedy_source, GREEDY_SOURCES)
+        from gapl.effects.rollouts import CONTINUATIONS
+
+        check_choice("planner_options.continuation", self.continuation, CONTINUATIONS)
 
 
 class Planner:
@@ -557,7 +563,8 @@ class RolloutPlanner(Planner):
         if self.top_k < N_ACTIONS:
             self.llm = _LLMEffects(scenario, llm_config, options.horizon, env_knobs)
         self.grounder = grounder
-        self.rollout = RolloutConfig(horizon=options.horizon, num_rollouts=options.num_rollouts)
+        self.rollout = RolloutConfig(horizon=options.horizon, num_rollouts=options.num_rollouts,
+                                     continuation=options.continuation)
         self.seed_seq = np.random.SeedSequence(0)
         self.t = 0
 
@@ -579,7 +586,8 @@ class RolloutPlanner(Planner):
 
     def describe(self):
         return {**super().describe(), "grounder_stats": self.grounder.checkpoint, "top_k": self.top_k,
-                "horizon": self.rollout.horizon, "num_rollouts": self.rollout.num_rollouts}
+                "horizon": self.rollout.horizon, "num_rollouts": self.rollout.num_rollouts,
+                "continuation": self.rollout.continuation}
 
 
 class WorldModelPlanner(Planner):

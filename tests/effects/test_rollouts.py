@@ -71,8 +71,54 @@ def test_no_perturbation_is_deterministic():
     np.testing.assert_array_equal(a, b)
 
 
+def _executed_actions(monkeypatch, env, action, cfg, seed):
+    """The ego's meta-actions inside one rollout of ``action`` (recorded at the clone's ``step``)."""
+    from highway_env.envs.common.abstract import AbstractEnv
+
+    executed = []
+    step = AbstractEnv.step
+
+    def spy(self, a):
+        executed.append(int(a))
+        return step(self, a)
+
+    monkeypatch.setattr(AbstractEnv, "step", spy)
+    mean, _ = simulate_effects(env, actions=action, config=cfg, seed=seed)
+    monkeypatch.setattr(AbstractEnv, "step", step)
+    return executed, mean
+
+
+def test_idm_mobil_continuation_takes_the_action_once_then_the_driver(monkeypatch):
+    from gapl.evaluation.planners import ACTION_INDEX
+
+    env = make_env("highway", seed=2, vehicles_count=6)
+    env.reset()
+    core = highway_core(env)
+    cfg = RolloutConfig(horizon=6, perturb=False, continuation="idm_mobil")
+    faster = ACTION_INDEX["FASTER"]
+    executed, mean = _executed_actions(monkeypatch, env, faster, cfg, seed=0)
+    assert executed[0] == faster and 1 < len(executed) <= 6
+    # the later steps are the IDM/MOBIL driver's choices in the clone's own states: replay them by hand
+    from gapl.effects.rollouts import clone_env
+    from gapl.evaluation.planners import IDMMobilPlanner
+
+    replay, driver = clone_env(core, 0, perturb=False), IDMMobilPlanner()
+    replay.step(faster)
+    for a in executed[1:]:
+        assert driver.act(replay, None, {}) == a
+        replay.step(a)
+    repeated, rep_mean = _executed_actions(monkeypatch, env, faster, RolloutConfig(horizon=6, perturb=False), seed=0)
+    assert set(repeated) == {faster}
+    assert executed != repeated and not np.array_equal(mean, rep_mean)
+    # one step: nothing to continue, both readings agree exactly
+    one = [simulate_effects(env, config=RolloutConfig(horizon=1, continuation=c), seed=4)[0]
+           for c in ("repeat", "idm_mobil")]
+    np.testing.assert_array_equal(*one)
+
+
 @pytest.mark.parametrize("kwargs,field", [(dict(horizon=0), "horizon"), (dict(num_rollouts=0), "num_rollouts"),
-                                          (dict(gamma=0.0), "gamma"), (dict(speed_jitter=0.9), "speed_jitter")])
+                                          (dict(gamma=0.0), "gamma"), (dict(speed_jitter=0.9), "speed_jitter"),
+                                          (dict(continuation="idm"), r"continuation='idm'.*repeat.*idm_mobil")])
 def test_bad_rollout_config(kwargs, field):
     with pytest.raises(ConfigError, match=field):
         RolloutConfig(**kwargs)

@@ -115,3 +115,21 @@ def test_recipe_rejects_bad_override_before_work(tmp_path):
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "warm-up config: unknown key(s) ['horizn']; allowed keys: ['behaviour', 'common_seeds', 'env'" in res.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_the_continuation_is_part_of_a_datasets_identity_only_off_the_paper_reading():
+    from gapl.effects.warmup import WarmupConfig
+    from gapl.evaluation.advice import TruthConfig
+
+    paper = WarmupConfig(scenario="merge", samples=10, out="/tmp/x")
+    assert "continuation" not in paper.identity()  # datasets made before the option keep their identity
+    assert paper.rollout_config().continuation == "repeat"
+    driven = WarmupConfig(scenario="merge", samples=10, out="/tmp/x", continuation="idm_mobil")
+    assert driven.identity()["continuation"] == "idm_mobil" and driven.identity() != paper.identity()
+    assert driven.rollout_config().continuation == "idm_mobil"
+    assert "continuation" not in TruthConfig().base_identity()
+    assert TruthConfig(continuation="idm_mobil").rollout_config().continuation == "idm_mobil"
+    with pytest.raises(ConfigError, match=r"continuation.*allowed"):
+        WarmupConfig(scenario="merge", samples=10, out="/tmp/x", continuation="idle")
+    with pytest.raises(ConfigError, match=r"truth\.continuation"):
+        TruthConfig(continuation="idle")

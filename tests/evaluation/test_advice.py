@@ -54,6 +54,10 @@ def test_decision_metrics_known_answers():
     assert m["spearman_states"] == 3 and m["spearman"] == pytest.approx((1 - 1 - 0.25) / 3)
     assert m["best_share"] == {"LANE_LEFT": 0.5, "IDLE": 0.0, "LANE_RIGHT": 0.25, "FASTER": 0.0, "SLOWER": 0.25}
     assert m["chosen_share"]["SLOWER"] == 0.5
+    # mean of psi(a) - mean_b psi(b) over the states (row means 3, 3, 2, 0.2); sums to 0 over the actions
+    adv = m["truth_advantage"]
+    assert [adv[a] for a in ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")] == pytest.approx(
+        [-0.3, -0.55, 1.95, -0.55, -0.55])
 
 
 def test_psi_crash_term_changes_the_best_action():

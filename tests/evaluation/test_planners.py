@@ -204,3 +204,14 @@ def test_rollout_planner_is_reproducible_for_a_seed(assets):
         assert planner.llm is None
         actions.append(run(planner, env, "roundabout", seed=7, steps=3).actions)
     assert actions[0] == actions[1]
+
+
+def test_rollout_planner_passes_its_continuation_to_the_rollouts(assets):
+    from gapl.config import ConfigError
+
+    options = PlannerOptions(horizon=3, num_rollouts=1, top_k=N_ACTIONS, continuation="idm_mobil")
+    planner = build("rollout", "roundabout", assets, options=options)
+    assert planner.rollout.continuation == "idm_mobil" and planner.describe()["continuation"] == "idm_mobil"
+    assert build("rollout", "roundabout", assets, options=OPTIONS).rollout.continuation == "repeat"
+    with pytest.raises(ConfigError, match=r"planner_options\.continuation.*repeat.*idm_mobil"):
+        PlannerOptions(continuation="idm")
