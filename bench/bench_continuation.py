@@ -6,9 +6,10 @@
 States: every third decision step of episodes reset with seeds 5000, 5001, ... (no warm-up, truth set
 or evaluation uses them), driven by IDM/MOBIL with 20 % random actions in even episodes and by
 uniform random actions in odd ones. For each state and each continuation
-(:data:`gapl.effects.rollouts.CONTINUATIONS`: ``repeat`` the action for all L steps, the paper; or take
-it once and let ``idm_mobil`` drive on), K perturbed rollouts of each of the 5 actions
-(:func:`gapl.effects.rollouts.simulate_effects`, the same seed per state for both readings).
+(:data:`gapl.effects.rollouts.CONTINUATIONS`: ``repeat`` the action for all L steps, the paper; take
+it once and let ``idm_mobil`` drive on; or take it once and brake, ``slower``), K perturbed rollouts of
+each of the 5 actions (:func:`gapl.effects.rollouts.simulate_effects`, the same seed per state for every
+reading).
 
 Printed per continuation and action: the mean crash probability, the mean discounted reward, the
 mean of ``psi(a) - mean_b psi(b)`` over the states (what the shaped reward with

@@ -34,7 +34,9 @@ LOGGERS: dict[str, str | None] = {"csv": None, "tensorboard": "tensorboard", "wa
 
 PPO_METRICS: tuple[str, ...] = (
     "batch", "frames", "frames_per_s", "loss_ppo", "loss_distiller", "episode_return_shaped", "episode_return_env",
-    "episodes", "crashes", "collision_rate",
+    "episodes", "crashes", "collision_rate", "policy_entropy",
+    "action_share_LANE_LEFT", "action_share_IDLE", "action_share_LANE_RIGHT", "action_share_FASTER",
+    "action_share_SLOWER",
     "llm_calls_per_step", "llm_tokens_per_step", "llm_cost_usd", "llm_cost_usd_per_step", "llm_latency_s_per_step",
     "llm_fallbacks", "llm_budget_fallbacks",
     "eval_success_rate", "eval_collision_rate", "eval_return_env", "eval_return_shaped",

@@ -68,7 +68,8 @@ class WarmupStage:
     horizon: int = option(WarmupConfig.horizon, "L, decision steps per rollout (also the LLM prompt's horizon)")
     num_rollouts: int = option(WarmupConfig.num_rollouts, "K, rollouts per (state, action)")
     continuation: str = option(WarmupConfig.continuation, "after a rollout's first step: repeat the action (the "
-                               "paper) | idm_mobil (an IDM/MOBIL driver drives on; gapl.effects.rollouts)",
+                               "paper) | idm_mobil (an IDM/MOBIL driver drives on) | slower (the ego brakes; "
+                               "gapl.effects.rollouts)",
                                choices=CONTINUATIONS)
     workers: int = option(WarmupConfig.workers, "worker processes (1: in this process)", min=1, max=64)
     out: str = option("artifacts/warmup/${scenario}-n${env.vehicles_count}", "the dataset's directory (reused when "

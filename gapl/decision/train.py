@@ -250,18 +250,20 @@ def train(cfg: TrainRunConfig, grounder_ckpt: Path | None, stats, out: Path, *, 
                     with torch.no_grad():
                         gae(batch)
                     flat = batch.reshape(-1)
-                    losses_ppo, losses_dis = [], []
+                    losses_ppo, losses_dis, entropies = [], [], []
                     for _ in range(p.epochs):
                         perm = torch.randperm(flat.shape[0])
                         for i in range(0, flat.shape[0], p.minibatch):
-                            l_ppo, l_dis = update(flat[perm[i : i + p.minibatch]], loss_mod, distiller, optim, p,
-                                                  train_distiller=preset.trains_distiller)
+                            l_ppo, l_dis, ent = update(flat[perm[i : i + p.minibatch]], loss_mod, distiller, optim, p,
+                                                       train_distiller=preset.trains_distiller)
                             losses_ppo.append(l_ppo)
+                            entropies.append(ent)
                             if l_dis is not None:
                                 losses_dis.append(l_dis)
 
                     # Log the batch
                     row = log_batch(batch, batch_idx, frames_done, losses_ppo, losses_dis, logger, evaluator,
+                                    entropies=entropies,
                                     frames_per_s=frames_done / max(time.time() - t0, 1e-9) if start_batch == 0
                                     else None)
                     history.append(row)
@@ -299,10 +301,11 @@ def train(cfg: TrainRunConfig, grounder_ckpt: Path | None, stats, out: Path, *, 
     return actor, distiller, reward_norm, history, counters
 
 
-def update(minibatch, loss_mod, distiller, optim, p, *, train_distiller: bool) -> tuple[float, float | None]:
+def update(minibatch, loss_mod, distiller, optim, p, *, train_distiller: bool) -> tuple[float, float | None, float]:
     """One optimizer step on ``minibatch``: ``lambda_PPO (L_objective + L_critic + L_entropy)``, plus
     ``lambda_Dis L_Dis`` over the LLM's valid candidates when ``train_distiller``; gradients clipped to
-    ``p.max_grad_norm`` over the actor-critic and the distiller. Returns ``(L_PPO, L_Dis or None)``."""
+    ``p.max_grad_norm`` over the actor-critic and the distiller. Returns ``(L_PPO, L_Dis or None, H)``,
+    ``H`` the policy's mean entropy on the minibatch [nats] before the step (``ClipPPOLoss``'s ``entropy``)."""
     import torch
 
     from gapl.decision.utility import distiller_loss
@@ -319,12 +322,14 @@ def update(minibatch, loss_mod, distiller, optim, p, *, train_distiller: bool) -
     total.backward()
     torch.nn.utils.clip_grad_norm_(list(loss_mod.parameters()) + list(distiller.parameters()), p.max_grad_norm)
     optim.step()
-    return float(l_ppo.detach()), None if l_dis is None else float(l_dis.detach())
+    return float(l_ppo.detach()), None if l_dis is None else float(l_dis.detach()), float(terms["entropy"].detach())
 
 
 def log_batch(batch, batch_idx: int, frames: int, losses_ppo: list[float], losses_dis: list[float], logger,
-              evaluator, *, frames_per_s: float | None) -> dict:
-    """The history row of one batch (losses, episode returns, crashes), logged with the LLM metrics
+              evaluator, *, frames_per_s: float | None, entropies: list[float] | None = None) -> dict:
+    """The history row of one batch (losses, episode returns, crashes, the sampling policy's mean entropy
+    ``policy_entropy`` [nats; ln 5 = 1.609 is uniform] and the share of each action in the collected frames
+    ``action_share``, index order of ``gapl.actions``), logged with the LLM metrics
     (``gapl.loggers.PPO_METRICS``) at step ``frames``.
 
     A batch of grid envs (``env.grid``: the td has ``("next", "grid_cell")``) adds ``episode_cells``, the
@@ -338,6 +343,8 @@ def log_batch(batch, batch_idx: int, frames: int, losses_ppo: list[float], losse
            "episode_return_shaped": shaped.mean().item() if shaped is not None else None,
            "episode_return_env": (raw if raw is not None else shaped).mean().item() if shaped is not None else None,
            "episodes": int(batch["next", "done"].sum()), "crashes": int(crashed.sum()),
+           "policy_entropy": sum(entropies) / len(entropies) if entropies else None,
+           "action_share": _action_share(batch["action"]),
            "frames_per_s": frames_per_s}
     cell_counts = {}
     if ("next", "grid_cell") in batch.keys(True):
@@ -349,6 +356,16 @@ def log_batch(batch, batch_idx: int, frames: int, losses_ppo: list[float], losse
             cell_counts[name] = cell_counts.get(name, 0) + 1
     logger.log({**row, **cell_counts, **_batch_metrics(row, evaluator)}, step=frames)
     return row
+
+
+def _action_share(action) -> list[float]:
+    """The share of each of the 5 meta-actions (``gapl.actions`` index order) among a batch's actions."""
+    import torch
+
+    from gapl.actions import N_ACTIONS
+
+    counts = torch.bincount(action.reshape(-1).long(), minlength=N_ACTIONS).double()
+    return [round(float(c), 4) for c in counts / counts.sum().clamp_min(1.0)]
 
 
 def save_checkpoint(out: Path, *, loss_mod, actor, distiller, optim, collected: dict, batch: int, frames: int,
@@ -434,7 +451,10 @@ def _os_reason(err: OSError) -> str:
 
 def _batch_metrics(row: dict, evaluator) -> dict:
     """The logged metrics of one batch beyond its history row (names: ``gapl.loggers.PPO_METRICS``)."""
-    out = {"collision_rate": row["crashes"] / row["episodes"] if row["episodes"] else None}
+    from gapl.actions import ACTION_NAMES
+
+    out = {"collision_rate": row["crashes"] / row["episodes"] if row["episodes"] else None,
+           **{f"action_share_{name}": share for name, share in zip(ACTION_NAMES, row["action_share"], strict=True)}}
     if evaluator is not None:
         c = evaluator.counters.as_dict()  # cumulative over this process's training
         out.update({"llm_calls_per_step": c["calls_per_step"], "llm_tokens_per_step": c["tokens_per_step"],

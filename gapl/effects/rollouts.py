@@ -10,7 +10,10 @@ What the ego does after the first step (``RolloutConfig.continuation``, :data:`C
   effects are those of holding the decision (ten SLOWER steps, ten lane changes);
 * ``idm_mobil``: ``a`` is executed once, then highway-env's IDM/MOBIL driver
   (:class:`gapl.evaluation.planners.IDMMobilPlanner`) decides the other ``L - 1`` steps, so the
-  effects are those of taking ``a`` now and then driving on as an ordinary driver would.
+  effects are those of taking ``a`` now and then driving on as an ordinary driver would;
+* ``slower``: ``a`` is executed once, then SLOWER for the other ``L - 1`` steps, so the effects are
+  those of taking ``a`` now and then braking: whether the ego can still stop safely after ``a``
+  (a cautious driver's reading, between holding ``a`` and handing over to IDM/MOBIL).
 
 Perturbation ``xi`` (the other drivers' unobserved behaviour), per clone:
 
@@ -40,16 +43,19 @@ from typing import Any
 
 import numpy as np
 
-from gapl.actions import N_ACTIONS
+from gapl.actions import ACTION_NAMES, N_ACTIONS
 from gapl.config import check_choice, check_float, check_int
 from gapl.effects.functions import N_EFFECTS, aggregate_effects, ego_control, step_effects
 
 ROLLOUT_LENGTHS = (8, 10, 12, 16)
 """The paper's rollout lengths L (Appendix A, Fig. 3). Others are accepted if positive."""
 
-CONTINUATIONS = ("repeat", "idm_mobil")
+CONTINUATIONS = ("repeat", "idm_mobil", "slower")
 """What the ego does after a rollout's first step (module docstring): ``repeat`` the action (the
-paper) or let ``idm_mobil`` drive on."""
+paper), let ``idm_mobil`` drive on, or brake (``slower``)."""
+
+SLOWER = ACTION_NAMES.index("SLOWER")
+"""The action index the ``slower`` continuation repeats after the first step."""
 
 
 @dataclass(frozen=True)
@@ -66,8 +72,8 @@ class RolloutConfig:
             numbers). Each action's effects keep their distribution; the *differences* between
             the actions of a state, which decide the advice, lose the noise of independent draws
             of the other drivers. ``False`` draws independent seeds per action.
-        continuation: after the first step, ``repeat`` the action (the paper) or let the ``idm_mobil``
-            driver decide (:data:`CONTINUATIONS`).
+        continuation: after the first step, ``repeat`` the action (the paper), let the ``idm_mobil``
+            driver decide, or brake with ``slower`` (:data:`CONTINUATIONS`).
     """
 
     horizon: int = 10
@@ -128,7 +134,12 @@ def rollout_once(core: Any, action: int, config: RolloutConfig, seed: int | None
     prev_acc, prev_steer = ego_control(clone.vehicle)
     steps = []
     for step in range(config.horizon):
-        executed = action if driver is None or step == 0 else driver.act(clone, None, {})
+        if step == 0 or config.continuation == "repeat":
+            executed = action
+        elif config.continuation == "slower":
+            executed = SLOWER
+        else:
+            executed = driver.act(clone, None, {})
         _, reward, terminated, _, _ = clone.step(executed)
         acc, steer = ego_control(clone.vehicle)
         steps.append(step_effects(reward, clone.vehicle.crashed, acc, steer, prev_acc, prev_steer))

@@ -141,7 +141,8 @@ class WarmupConfig:
     common_seeds: bool = option(False, "true: the 5 actions of a state share their rollouts' perturbation seeds "
                                 "(RolloutConfig)")
     continuation: str = option("repeat", "after a rollout's first step: repeat the action (the paper) | idm_mobil "
-                               "(highway-env's IDM/MOBIL driver drives on; RolloutConfig)", choices=CONTINUATIONS)
+                               "(highway-env's IDM/MOBIL driver drives on) | slower (the ego brakes; RolloutConfig)",
+                               choices=CONTINUATIONS)
 
     def __post_init__(self):
         check_config(self)

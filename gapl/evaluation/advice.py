@@ -104,8 +104,8 @@ class TruthConfig:
     speed_jitter: float = 0.1
     """Other vehicles' desired-speed perturbation (relative), as in the warm-up."""
     continuation: str = "repeat"
-    """After a rollout's first step: ``repeat`` the action (the paper) or ``idm_mobil`` drives on
-    (:data:`gapl.effects.rollouts.CONTINUATIONS`)."""
+    """After a rollout's first step: ``repeat`` the action (the paper), ``idm_mobil`` drives on
+    or ``slower`` brakes (:data:`gapl.effects.rollouts.CONTINUATIONS`)."""
     vehicles_count: int = 10
     """``N``, observed vehicles (ego included)."""
     env: dict[str, Any] = field(default_factory=dict)

@@ -74,8 +74,8 @@ class PlannerOptions:
             usefulness probabilities.
         max_reflections: reflections kept in Reflexion's prompt (oldest dropped first).
         greedy_source: whose effects ``greedy`` scores by psi: ``grounder`` or ``llm``.
-        continuation: after a ``rollout`` candidate's first step, ``repeat`` it (the paper) or let
-            ``idm_mobil`` drive on (:data:`gapl.effects.rollouts.CONTINUATIONS`).
+        continuation: after a ``rollout`` candidate's first step, ``repeat`` it (the paper), let
+            ``idm_mobil`` drive on or brake with ``slower`` (:data:`gapl.effects.rollouts.CONTINUATIONS`).
     """
 
     horizon: int = 10

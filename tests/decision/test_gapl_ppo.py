@@ -1,4 +1,5 @@
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -32,6 +33,10 @@ def test_tiny_run_writes_summary_then_resumes(tmp_path):
     assert float(state["reward_norm"]["count"]) == 64  # Nor(r_env) learnt from every collected step
     history = json.loads((out / "history.json").read_text())
     assert [h["frames"] for h in history] == [32, 64]
+    for h in history:  # the sampling policy's entropy (5 actions: at most ln 5) and its actions' shares
+        assert 0.0 < h["policy_entropy"] <= math.log(5) + 1e-6
+        assert len(h["action_share"]) == 5 and sum(h["action_share"]) == pytest.approx(1.0, abs=1e-3)
+        assert all(32 * share == pytest.approx(round(32 * share), abs=1e-2) for share in h["action_share"])
     # resume with a larger budget: continues from frame 64, does not start over
     res = subprocess.run(tiny(tmp_path, "ppo.total_frames=96", "checkpoint_every=1", "resume=true"), cwd=ROOT,
                          capture_output=True, text=True, timeout=600)

@@ -116,9 +116,29 @@ def test_idm_mobil_continuation_takes_the_action_once_then_the_driver(monkeypatc
     np.testing.assert_array_equal(*one)
 
 
+def test_slower_continuation_takes_the_action_once_then_brakes(monkeypatch):
+    from gapl.evaluation.planners import ACTION_INDEX
+
+    env = make_env("intersection", seed=3, vehicles_count=6)
+    env.reset()
+    faster, slower = ACTION_INDEX["FASTER"], ACTION_INDEX["SLOWER"]
+    executed, mean = _executed_actions(monkeypatch, env, faster, RolloutConfig(horizon=5, perturb=False,
+                                                                               continuation="slower"), seed=0)
+    assert executed[0] == faster and set(executed[1:]) == {slower} and len(executed) > 1
+    # braking after one FASTER step is not holding FASTER, and not SLOWER from the start either
+    held, held_mean = _executed_actions(monkeypatch, env, faster, RolloutConfig(horizon=5, perturb=False), seed=0)
+    braked, braked_mean = _executed_actions(monkeypatch, env, slower, RolloutConfig(horizon=5, perturb=False), seed=0)
+    assert set(held) == {faster} and set(braked) == {slower}
+    assert not np.array_equal(mean, held_mean) and not np.array_equal(mean, braked_mean)
+    # SLOWER first: the continuation is the action itself, so both readings agree exactly
+    same = [simulate_effects(env, actions=slower, config=RolloutConfig(horizon=5, continuation=c), seed=4)[0]
+            for c in ("repeat", "slower")]
+    np.testing.assert_array_equal(*same)
+
+
 @pytest.mark.parametrize("kwargs,field", [(dict(horizon=0), "horizon"), (dict(num_rollouts=0), "num_rollouts"),
                                           (dict(gamma=0.0), "gamma"), (dict(speed_jitter=0.9), "speed_jitter"),
-                                          (dict(continuation="idm"), r"continuation='idm'.*repeat.*idm_mobil")])
+                                          (dict(continuation="idm"), r"continuation='idm'.*repeat.*idm_mobil.*slower")])
 def test_bad_rollout_config(kwargs, field):
     with pytest.raises(ConfigError, match=field):
         RolloutConfig(**kwargs)
