@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from gapl.actions import ACTION_NAMES, N_ACTIONS
+from gapl.actions import ACTION_INDEX, N_ACTIONS
 from gapl.config import check_choice, check_float, check_int
 from gapl.effects.functions import N_EFFECTS, aggregate_effects, ego_control, step_effects
 
@@ -53,9 +53,6 @@ ROLLOUT_LENGTHS = (8, 10, 12, 16)
 CONTINUATIONS = ("repeat", "idm_mobil", "slower")
 """What the ego does after a rollout's first step (module docstring): ``repeat`` the action (the
 paper), let ``idm_mobil`` drive on, or brake (``slower``)."""
-
-SLOWER = ACTION_NAMES.index("SLOWER")
-"""The action index the ``slower`` continuation repeats after the first step."""
 
 
 @dataclass(frozen=True)
@@ -137,7 +134,7 @@ def rollout_once(core: Any, action: int, config: RolloutConfig, seed: int | None
         if step == 0 or config.continuation == "repeat":
             executed = action
         elif config.continuation == "slower":
-            executed = SLOWER
+            executed = ACTION_INDEX["SLOWER"]
         else:
             executed = driver.act(clone, None, {})
         _, reward, terminated, _, _ = clone.step(executed)
