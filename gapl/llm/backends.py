@@ -465,6 +465,8 @@ def register_backends() -> None:
             model_response.model = f"gapl-rules/{name}"
             model_response.usage = Usage(prompt_tokens=prompt_tokens, completion_tokens=completion_tokens,
                                          total_tokens=prompt_tokens + completion_tokens)
+            # The rules run here for free: litellm reads a stamped cost instead of pricing the call.
+            model_response._hidden_params["response_cost"] = 0.0
             return model_response
 
         async def acompletion(self, *args, **kwargs):
@@ -472,4 +474,16 @@ def register_backends() -> None:
 
     handlers = [p for p in litellm.custom_provider_map if p.get("provider") != "gapl-rules"]
     litellm.custom_provider_map = handlers + [{"provider": "gapl-rules", "custom_handler": RuleBasedEffectLLM()}]
+    litellm.register_model(free_models("gapl-rules", RULE_MODELS))
     _REGISTERED = True
+
+
+def free_models(provider: str, names) -> dict[str, dict]:
+    """``litellm.register_model`` entries pricing ``provider/<name>`` for each of ``names`` at zero per token.
+
+    An in-process provider costs nothing, and a model litellm knows is priced by one lookup: an unknown one
+    sends litellm's cost calculator through its fallback generalisations on every call (about a quarter of a
+    rule-based call's CPU time, ``docs/benchmarks.md``)."""
+    return {f"{provider}/{name}": {"input_cost_per_token": 0.0, "output_cost_per_token": 0.0,
+                                   "cache_creation_input_token_cost": 0.0, "cache_read_input_token_cost": 0.0,
+                                   "litellm_provider": provider, "mode": "chat"} for name in names}

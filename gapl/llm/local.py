@@ -115,6 +115,7 @@ def register_local() -> None:
             model_response.model = f"local/{model}"
             model_response.usage = Usage(prompt_tokens=prompt_tokens, completion_tokens=completion_tokens,
                                          total_tokens=prompt_tokens + completion_tokens)
+            model_response._hidden_params["response_cost"] = 0.0  # runs here for free: nothing for litellm to price
             return model_response
 
     litellm.custom_provider_map = list(litellm.custom_provider_map) + [

@@ -65,6 +65,27 @@ def test_rule_backend_answers_batches():
     assert not answers_batches(litellm, "openai")
 
 
+@pytest.mark.parametrize("model", ["gapl-rules/v1", "gapl-rules/v2"])
+def test_rule_models_are_priced_at_zero_without_a_lookup_fallback(model, monkeypatch):
+    """litellm knows the rule models at zero per token, and an answer carries its cost (0.0), so litellm's
+    cost calculator reads it instead of pricing the call (the fallback search ran on every call)."""
+    import litellm
+    import litellm.cost_calculator as cost_calculator
+
+    register_backends()
+    info = litellm.get_model_info(model)
+    assert (info["input_cost_per_token"], info["output_cost_per_token"], info["litellm_provider"]) == (
+        0.0, 0.0, "gapl-rules")
+    priced = []
+    real = cost_calculator.completion_cost
+    monkeypatch.setattr(cost_calculator, "completion_cost", lambda *a, **k: priced.append(1) or real(*a, **k))
+    resp = litellm.completion(model=model, messages=[{"role": "user", "content": "no online data here"}])
+    assert resp._hidden_params["response_cost"] == 0.0
+    assert priced == []  # the stamped cost was used
+    assert litellm.completion_cost(completion_response=resp) == 0.0
+    assert resp.usage.prompt_tokens > 0  # token counts are still reported
+
+
 def test_one_call_per_batch_same_effects_counters_and_cache(tmp_path, spy):
     per_state, batched = make(tmp_path, "a", False), make(tmp_path, "b", True)
     d = datas()
