@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from recipe_calls import exit_2_stderr
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -218,16 +219,26 @@ def test_multi_sync_run_killed_then_resumed(tmp_path):
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["frames"] == 128
 
 
-@pytest.mark.parametrize("override,match", [("collector.kind=async", "collector.kind='async'"),
-                                            ("collector.workers=0", "collector.workers=0"),
-                                            ("collector.backend=spark", "collector.backend='spark'"),
-                                            ("collector.backend=ray collector.kind=single",
-                                             "collector.kind='single' is local only"),
-                                            ("collector.address=auto", "needs collector.backend=ray"),
-                                            ("collector.backend=ray collector.address=nowhere",
-                                             "collector.address='nowhere' is not a Ray address"),
-                                            ("+collector.speed=1", "unknown key(s) ['speed']")])
-def test_bad_collector_config_fails_before_work(tmp_path, override, match):
+BAD_COLLECTOR = [("collector.kind=async", "collector.kind='async'"),
+                 ("collector.workers=0", "collector.workers=0"),
+                 ("collector.backend=spark", "collector.backend='spark'"),
+                 ("collector.backend=ray collector.kind=single", "collector.kind='single' is local only"),
+                 ("collector.address=auto", "needs collector.backend=ray"),
+                 ("collector.backend=ray collector.address=nowhere", "collector.address='nowhere' is not a Ray address"),
+                 ("+collector.speed=1", "unknown key(s) ['speed']")]
+
+
+def test_bad_collector_config_fails_before_work_on_the_command_line(tmp_path):
+    override, match = BAD_COLLECTOR[0]
     res = subprocess.run(_tiny(tmp_path, *override.split()), cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 2 and match in res.stderr
+    assert not (tmp_path / "wu").exists()
+
+
+@pytest.mark.parametrize("override,match", BAD_COLLECTOR[1:])
+def test_bad_collector_config_fails_before_work(tmp_path, capsys, override, match):
+    """The recipe's config and run_command over gapl.decision.train.run, in this process (recipe_calls)."""
+    from gapl.decision import train
+
+    assert match in exit_2_stderr(capsys, "gapl_ppo", train.run, *_tiny(tmp_path, *override.split())[2:])
     assert not (tmp_path / "wu").exists()

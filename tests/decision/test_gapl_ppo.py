@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from recipe_calls import exit_2_stderr
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -74,11 +75,23 @@ def test_plain_ppo_preset_runs(tmp_path):
     assert summary["eval_episodes"] == 0 and summary["collision_rate"] is None and summary["frames"] == 32
 
 
-@pytest.mark.parametrize("override,match", [("preset=fancy", "preset='fancy'"), ("decision.w_llm=1.5", "w_llm=1.5"),
-                                            ("llm.temperature=9", "temperature=9")])
-def test_bad_config_fails_before_work(tmp_path, override, match):
+BAD_CONFIG = [("preset=fancy", "preset='fancy'"), ("decision.w_llm=1.5", "w_llm=1.5"),
+              ("llm.temperature=9", "temperature=9")]
+
+
+def test_bad_config_fails_before_work_on_the_command_line(tmp_path):
+    override, match = BAD_CONFIG[0]
     res = subprocess.run(tiny(tmp_path, override), cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode != 0 and match in res.stderr
+    assert not (tmp_path / "wu").exists()
+
+
+@pytest.mark.parametrize("override,match", BAD_CONFIG[1:])
+def test_bad_config_fails_before_work(tmp_path, capsys, override, match):
+    """The recipe's config and run_command over gapl.decision.train.run, in this process (recipe_calls)."""
+    from gapl.decision import train
+
+    assert match in exit_2_stderr(capsys, "gapl_ppo", train.run, *tiny(tmp_path, override)[2:])
     assert not (tmp_path / "wu").exists()
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import recipe_calls
 
 from gapl.config import ConfigError
 from gapl.effects.warmup import WarmupConfig, generate_warmup, load_warmup
@@ -102,15 +103,19 @@ def test_bad_warmup_config(kwargs, match, tmp_path):
 
 
 def test_recipe_rejects_bad_override_before_work(tmp_path):
-    res = subprocess.run([sys.executable, str(ROOT / "recipes" / "warmup.py"), "horizon=0", f"out={tmp_path / 'x'}"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert res.returncode != 0
-    assert "horizon=0" in res.stderr and "allowed values" in res.stderr
+    from hydra.errors import ConfigCompositionException
+
+    from gapl.effects import warmup
+
+    # in this process: the recipe's composed config (recipe_calls) through gapl.effects.warmup.run, whose
+    # ConfigError recipes/warmup.py prints as "error: ..." with exit status 2
+    with pytest.raises(ConfigError) as err:
+        warmup.run(recipe_calls.values("warmup", "horizon=0", f"out={tmp_path / 'x'}"))
+    assert "horizon=0" in str(err.value) and "allowed values" in str(err.value)
     assert not (tmp_path / "x").exists()
-    res = subprocess.run([sys.executable, str(ROOT / "recipes" / "warmup.py"), "horizn=3"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert res.returncode != 0 and "horizn" in res.stderr
-    # forced past hydra's struct check: the recipe names the allowed keys
+    with pytest.raises(ConfigCompositionException, match="horizn"):  # hydra's struct check, before the recipe runs
+        recipe_calls.compose("warmup", "horizn=3")
+    # forced past hydra's struct check: the recipe names the allowed keys (the command line, end to end)
     res = subprocess.run([sys.executable, str(ROOT / "recipes" / "warmup.py"), "+horizn=3", f"out={tmp_path / 'x'}"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "warm-up config: unknown key(s) ['horizn']; allowed keys: ['behaviour', 'common_seeds', 'continuation', 'env'" in res.stderr

@@ -7,13 +7,18 @@ import sys
 from pathlib import Path
 
 import pytest
+from recipe_calls import exit_2_stderr
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
+def evaluate_overrides(out, *extra):
+    return ["scenario=merge", "episodes=2", "seeds=[0,3]", "max_steps=4", "env.vehicles_count=5", "progress=false",
+            f"out={out}", *extra]
+
+
 def evaluate(out, *extra):
-    cmd = [sys.executable, str(ROOT / "recipes" / "evaluate.py"), "scenario=merge", "episodes=2", "seeds=[0,3]",
-           "max_steps=4", "env.vehicles_count=5", "progress=false", f"out={out}", *extra]
+    cmd = [sys.executable, str(ROOT / "recipes" / "evaluate.py"), *evaluate_overrides(out, *extra)]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 
@@ -62,12 +67,24 @@ def test_target_trajectory_does_not_depend_on_the_planner(tmp_path):
     assert [r["actions"] for r in idm] != [r["actions"] for r in rnd]
 
 
-@pytest.mark.parametrize("override,match", [
+BAD_CONFIG = [
     ("planner=fancy", "planner='fancy'"), ("seeds=[]", "seeds=[]"), ("workers=0", "workers=0"),
     ("planner=ppo", "needs checkpoint"), ("planner_options.top_k=9", "top_k=9"), ("llm.temperature=9", "temperature=9"),
     ("env_shift=maybe", "env_shift='maybe'"),
-])
-def test_bad_config_fails_before_work(tmp_path, override, match):
+]
+
+
+def test_bad_config_fails_before_work_on_the_command_line(tmp_path):
+    override, match = BAD_CONFIG[0]
     res = evaluate(tmp_path / "x", override)
     assert res.returncode == 2 and match in res.stderr
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("override,match", BAD_CONFIG[1:])
+def test_bad_config_fails_before_work(tmp_path, capsys, override, match):
+    """The recipe's config and run_command over gapl.evaluation.evaluate.run, in this process (recipe_calls)."""
+    from gapl.evaluation import evaluate as library
+
+    assert match in exit_2_stderr(capsys, "evaluate", library.run, *evaluate_overrides(tmp_path / "x", override))
     assert not (tmp_path / "x").exists()

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from recipe_calls import exit_2_stderr
 
 from gapl.config import ConfigError
 from gapl.envs import FEATURES, make_gym_env
@@ -164,18 +165,19 @@ def test_runs_without_a_shaped_reward_and_missing_files_are_refused(runs, tmp_pa
         ShapedReturnScorer(tmp_path / "bad.pt")
 
 
-def test_recipe_errors_name_the_field(runs, evaluated, tmp_path):
+def test_recipe_errors_name_the_field(runs, evaluated, tmp_path, capsys):
     _, out = evaluated
     base = [sys.executable, str(ROOT / "recipes" / "shaped_return.py"), "progress=false", f"out={tmp_path / 'o'}"]
     res = subprocess.run([*base, f"episodes={tmp_path / 'missing.jsonl'}", f"checkpoint={runs['gapl']}"], cwd=ROOT,
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 2 and "episodes=" in res.stderr and "does not exist" in res.stderr
-    res = subprocess.run([*base, f"episodes={out / 'episodes.jsonl'}", f"checkpoint={runs['other_scenario']}"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 2 and "scenario='highway'" in res.stderr
-    res = subprocess.run([*base, f"episodes={out / 'episodes.jsonl'}", f"checkpoint={runs['gapl']}", "tolerance=0"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 2 and "tolerance" in res.stderr
+    # the other errors in this process: the recipe's config and run_command over shaped_return.run
+    err = exit_2_stderr(capsys, "shaped_return", shaped_return.run, *base[2:], f"episodes={out / 'episodes.jsonl'}",
+                        f"checkpoint={runs['other_scenario']}")
+    assert "scenario='highway'" in err
+    err = exit_2_stderr(capsys, "shaped_return", shaped_return.run, *base[2:], f"episodes={out / 'episodes.jsonl'}",
+                        f"checkpoint={runs['gapl']}", "tolerance=0")
+    assert "tolerance" in err
     res = subprocess.run([*base, f"episodes={out / 'episodes.jsonl'}", f"checkpoint={runs['gapl']}"], cwd=ROOT,
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from recipe_calls import exit_2_stderr
 
 from gapl.config import ConfigError
 
@@ -118,13 +119,19 @@ def test_killed_run_resumes_to_the_same_curve_points(stages, tmp_path):
         [int(r["frames"]) for r in want]
 
 
-def test_main_job_rejects_bad_curve_settings_before_work(stages, tmp_path):
-    for override, shown in (("eval.every_frames=12", "eval.every_frames=12 must be a multiple of ppo.frames_per_batch=8"),
-                            ("eval.every_frames=-8", "eval.every_frames=-8 is out of range"),
+def test_main_job_rejects_bad_curve_settings_before_work(stages, tmp_path, capsys):
+    from gapl.decision import train
+
+    res = subprocess.run(tiny(tmp_path, tmp_path / "run", "eval.every_frames=12"), cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 2 and "eval.every_frames=12 must be a multiple of ppo.frames_per_batch=8" in res.stderr, \
+        res.stderr[-2000:]
+    assert not (tmp_path / "wu").exists() and not (tmp_path / "run").exists()
+    # the others in this process: the recipe's config and run_command over gapl.decision.train.run (recipe_calls)
+    for override, shown in (("eval.every_frames=-8", "eval.every_frames=-8 is out of range"),
                             ("eval.curve_episodes=0", "eval.curve_episodes=0 is out of range")):
-        res = subprocess.run(tiny(tmp_path, tmp_path / "run", override), cwd=ROOT, capture_output=True, text=True,
-                             timeout=300)
-        assert res.returncode == 2 and shown in res.stderr, res.stderr[-2000:]
+        err = exit_2_stderr(capsys, "gapl_ppo", train.run, *tiny(tmp_path, tmp_path / "run", override)[2:])
+        assert shown in err, err[-2000:]
         assert not (tmp_path / "wu").exists() and not (tmp_path / "run").exists()
 
 

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+import recipe_calls
 from omegaconf import OmegaConf
 from scipy import stats
 
@@ -135,7 +136,7 @@ def test_small_plan_env_sensitivity_reuses_table1_runs_and_trains_over_the_grid(
     assert sum(cells[k].kind == "eval" for k in keys) == 36 and sum(cells[k].kind == "train" for k in keys) == 4
 
 
-@pytest.mark.parametrize("override,match", [
+CONFIG_ERRORS = [
     ("budget=huge", "budget='huge' is not allowed; allowed values: ['tiny', 'small', 'paper']"),
     ("tables=[table1,table9]", "tables[]='table9' is not allowed"),
     ("budgets.tiny.seeds=[]", "budgets.tiny.seeds=[] must be a non-empty list"),
@@ -148,10 +149,25 @@ def test_small_plan_env_sensitivity_reuses_table1_runs_and_trains_over_the_grid(
     ("budgets.tiny.envsens.scenario=merge", "budgets.tiny.envsens.scenario='merge' is not allowed"),
     ("budgets.tiny.envsens.grid={lanes_count:[2,5]}", "budgets.tiny.envsens.grid: cell {'lanes_count': 5, "
      "'vehicles_density': 2}: lanes_count=5 is not allowed"),
-])
-def test_config_errors_before_any_work(tmp_path, override, match):
+]
+
+
+def test_config_errors_before_any_work_on_the_command_line(tmp_path):
+    override, match = CONFIG_ERRORS[0]
     res = subprocess.run(cli(tmp_path, override), cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and match in res.stderr, res.stderr[-2000:]
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "art").exists()
+
+
+@pytest.mark.parametrize("override,match", CONFIG_ERRORS[1:])
+def test_config_errors_before_any_work(tmp_path, override, match):
+    """What recipes/paper_tables.py's main does, in this process: its composed config (recipe_calls), checked by
+    PaperTablesConfig.from_dict, then paper_tables.run; a ConfigError is its exit status 2."""
+    cmd = cli(tmp_path, override)
+    with pytest.raises(ConfigError) as err:
+        paper_tables.run(plan.PaperTablesConfig.from_dict(recipe_calls.values("paper_tables", *cmd[2:])),
+                         "python recipes/paper_tables.py " + " ".join(cmd[2:]))
+    assert match in str(err.value)
     assert not (tmp_path / "runs").exists() and not (tmp_path / "art").exists()
 
 
