@@ -14,9 +14,10 @@ training + 4 evaluation + 4 score cells. The order of the two configurations alt
 
 Ray's overhead per cell, two ways: (a) in the workers=1 run, the time :func:`gapl.experiments.runner.execute`
 spent beyond the sum of the cells' own wall times (``result.json``'s ``wall_s``), per cell: Ray's start
-and stop, a fresh worker process per cell with its imports (gapl, torch), scheduling; (b) Ray alone:
-``--noop-tasks`` chained no-op tasks with the cells' options (``max_calls=1``: a fresh worker process
-each, the cells' ``runtime_env``) on an embedded Ray, per task.
+and stop, the worker processes' start and imports (gapl, torch; a worker runs up to
+``gapl.experiments.runner.CELLS_PER_WORKER`` cells), scheduling; (b) Ray alone: ``--noop-tasks``
+chained no-op tasks on an embedded Ray, per task, with the cells' options (``max_calls=CELLS_PER_WORKER``,
+the cells' ``runtime_env``) and with ``max_calls=1`` (a fresh worker process per task).
 """
 
 from __future__ import annotations
@@ -62,26 +63,33 @@ def noop(*_needed):
 
 
 def ray_task_overhead(n: int) -> dict:
-    """Seconds per chained no-op task (fresh worker process each), and Ray's start and stop."""
+    """Seconds per chained no-op task with the cells' ``max_calls`` and with a fresh worker process per
+    task, and Ray's start and stop."""
     import os
 
     import ray
+
+    from gapl.experiments.runner import CELLS_PER_WORKER
 
     os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     t0 = time.perf_counter()
     ray.init(address="local", num_cpus=1, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
     start = time.perf_counter() - t0
-    task = ray.remote(max_calls=1)(noop).options(num_cpus=1, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
-    ray.get(task.remote())  # the runtime env's first setup
-    t0 = time.perf_counter()
-    ref = None
-    for _ in range(n):
-        ref = task.remote(*([ref] if ref is not None else []))
-    ray.get(ref)
-    per_task = (time.perf_counter() - t0) / n
+    per_task = {}
+    for name, calls in (("runner", CELLS_PER_WORKER), ("fresh", 1)):
+        task = ray.remote(max_calls=calls)(noop).options(num_cpus=1,
+                                                          runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+        ray.get(task.remote())  # the runtime env's first setup
+        t0 = time.perf_counter()
+        ref = None
+        for _ in range(n):
+            ref = task.remote(*([ref] if ref is not None else []))
+        ray.get(ref)
+        per_task[name] = (time.perf_counter() - t0) / n
     t0 = time.perf_counter()
     ray.shutdown()
-    return {"start_s": start, "per_task_s": per_task, "stop_s": time.perf_counter() - t0}
+    return {"start_s": start, "per_task_s": per_task["runner"], "fresh_per_task_s": per_task["fresh"],
+            "stop_s": time.perf_counter() - t0}
 
 
 def main() -> None:
@@ -119,8 +127,9 @@ def main() -> None:
     print(f"overhead per cell, workers=1 (running cells - sum of cell times) / cells: "
           f"{(one['execute_s'] - one['cell_s']) / one['cells']:.2f} s")
     ov = ray_task_overhead(args.noop_tasks)
-    print(f"Ray alone: {ov['per_task_s']:.2f} s per chained no-op task in a fresh worker process; embedded Ray "
-          f"start {ov['start_s']:.1f} s, stop {ov['stop_s']:.1f} s")
+    print(f"Ray alone: {ov['per_task_s']:.3f} s per chained no-op task with the cells' options, "
+          f"{ov['fresh_per_task_s']:.2f} s in a fresh worker process each; embedded Ray start {ov['start_s']:.1f} s, "
+          f"stop {ov['stop_s']:.1f} s")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@
   regenerated (``recipes/paper_tables.py``): validate, plan, run the cells, write the report
 * :mod:`gapl.experiments.plan`          the job's config check, its cells and their dependencies
   (``PlanBuilder``, ``make_plan``, ``needed``, ``check_existing``, ``estimate``)
-* :mod:`gapl.experiments.runner`        one cell in a fresh process (``run_cell``) and the process pool
+* :mod:`gapl.experiments.runner`        one cell (``run_cell``) and every unfinished cell as a Ray task
   (``execute``)
 * :mod:`gapl.experiments.results`       per-seed values from the cells' results, each table's rows
 * :mod:`gapl.experiments.plots`         the PNGs (training curves, Fig. 3, Appendix F, case study)

@@ -482,7 +482,7 @@ class PaperTablesConfig:
     runs: str = option("runs/paper/${budget}", "one directory per cell (training run / evaluation)")
     artifacts: str = option("artifacts/paper", "warm-up data and grounders, one per (scenario, N, L, samples); "
                                                "shared by budgets")
-    workers: int = option(2, "CPUs of the embedded Ray: cells at the same time (each a fresh process)", min=1,
+    workers: int = option(2, "CPUs of the embedded Ray: cells at the same time (each in its own Ray worker process)", min=1,
                           max=16)
     retries: int = option(2, "times a cell whose worker process died is run again (it resumes)", min=0, max=10)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)

@@ -1,11 +1,14 @@
-"""Running the cells of the paper's tables: :func:`run_cell` (one cell in a fresh process) and
+"""Running the cells of the paper's tables: :func:`run_cell` (one cell in a Ray worker process) and
 :func:`execute` (every unfinished cell as a Ray task, dependencies first).
 
 :func:`run_cell` takes a cell's picklable spec (:meth:`gapl.experiments.plan.Cell.spec`) and writes
 ``<dir>/result.json`` atomically; :func:`execute` is the only code that knows how cells are
-scheduled. Each cell is one Ray task in a fresh worker process (``max_calls=1``) that declares the
-CPUs it uses (:func:`cell_cpus`) and takes the tasks of the cells it needs as arguments, so Ray
-starts it after them; where Ray runs (embedded or a cluster): :mod:`gapl.experiments.ray_cluster`.
+scheduled. Each cell is one Ray task that declares the CPUs it uses (:func:`cell_cpus`) and takes the
+tasks of the cells it needs as arguments, so Ray starts it after them; where Ray runs (embedded or a
+cluster): :mod:`gapl.experiments.ray_cluster`. A worker process runs up to :data:`CELLS_PER_WORKER`
+cells one after another, so the imports (torch, torchrl, highway-env, litellm: seconds) are paid once
+per worker rather than once per cell; every cell sets its threads at its start and seeds what it
+draws from its own config, so its result does not depend on the cells its worker ran before.
 A task whose worker dies is retried (``retries`` times), and the retry resumes: finished cells are
 reused and training cells run with ``resume=true`` (from their last checkpoint).
 """
@@ -57,14 +60,20 @@ def seed_chunks(src: str, dst: str) -> int:
 
 
 def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
-    """Run one cell in this (fresh) process; writes ``<dir>/result.json`` atomically and returns it."""
-    from gapl.decision import train
-    from gapl.evaluation import evaluate, shaped_return
+    """Run one cell in this process; writes ``<dir>/result.json`` atomically and returns it. The cell's
+    lock is released when it ends, also when it raises (the process may run more cells)."""
     from gapl.locks import DirLock
 
     out = Path(spec["dir"])
     # its own lock file: a training cell's train.run locks the same directory as its run directory
-    lock = DirLock(out, what=f"cell {spec['key']}", name=".cell.lock").acquire()
+    with DirLock(out, what=f"cell {spec['key']}", name=".cell.lock"):
+        return _run_cell_locked(spec, out)
+
+
+def _run_cell_locked(spec: dict[str, Any], out: Path) -> dict[str, Any]:
+    from gapl.decision import train
+    from gapl.evaluation import evaluate, shaped_return
+
     atomic_write_json(out / "cell.json", {"key": spec["key"], "config": spec["config"], "command": spec["command"]})
     t0 = time.time()
     cfg = json.loads(json.dumps(spec["config"]))
@@ -88,7 +97,6 @@ def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
               "wall_s": round(time.time() - t0, 1), "finished": _dt.datetime.now().isoformat(timespec="seconds"),
               "result": result}
     atomic_write_json(out / "result.json", record)
-    lock.release()
     return {"key": spec["key"], "wall_s": record["wall_s"]}
 
 
@@ -104,6 +112,10 @@ def cell_threads(workers: int) -> int:
     """Torch/OMP threads of every cell process: 1 when cells run side by side (``workers > 1``), else 2."""
     return 1 if workers > 1 else 2
 
+
+CELLS_PER_WORKER = 16
+"""Cells one Ray worker process runs (``max_calls``) before Ray replaces it with a fresh one: the
+imports are paid once per worker, and what a long plan's worker may accumulate (memory) is bounded."""
 
 WORKER_FILE = "worker.json"
 """``<cell dir>/worker.json``: the process running the cell's task (pid, host, node IP, the driver run
@@ -148,7 +160,7 @@ def _failure(err: BaseException, retries: int) -> str:
 
 
 def execute(cells: dict[str, Cell], keys: list[str], cfg: dict[str, Any], log) -> dict[str, Any]:
-    """Run the unfinished ``keys`` as Ray tasks (dependencies first), each in a fresh worker process.
+    """Run the unfinished ``keys`` as Ray tasks (dependencies first), up to :data:`CELLS_PER_WORKER` per worker process.
 
     Where: :func:`gapl.experiments.ray_cluster.connect` (``cluster.address``; embedded with ``workers``
     CPUs by default). A cell whose worker dies is retried up to ``retries`` times; a cell that raises is
@@ -182,7 +194,7 @@ def execute(cells: dict[str, Cell], keys: list[str], cfg: dict[str, Any], log) -
 
         bar = tqdm(total=len(todo), desc="cells", unit="cell", disable=not cfg["progress"], dynamic_ncols=True)
 
-        task = ray.remote(max_calls=1)(_cell_task)
+        task = ray.remote(max_calls=CELLS_PER_WORKER)(_cell_task)
         refs: dict[str, Any] = {}
         for k in todo:  # dependencies first (plan.needed's order)
             needed = [refs[d] for d in cells[k].deps if d in refs]
