@@ -15,6 +15,11 @@ The grounder is randomly initialised at the default size (its cost does not depe
 Goals (issue 15): multi_sync plain >= 1.7x single plain, multi_sync gapl >= 0.85x multi_sync plain.
 Also the actor's decision latency at batch 1 (one observation stack [4, N, 5]), 1 thread, median.
 
+    python bench/bench_pipeline.py --ratio-repeats R [--scenarios highway] [--frames 768]
+
+instead runs plain PPO and GAPL under ``multi_sync`` alternately R times per scenario and prints the
+GAPL / plain ratio of each pair and their median (one pair's ratio moves with the machine's load).
+
     python bench/bench_pipeline.py --ray [--scenarios highway] [--presets wo_distiller gapl]
 
 instead compares ``collector.backend=ray`` (TorchRL's RayCollector on an embedded Ray, 2 actors and
@@ -84,9 +89,6 @@ def main():
     import torch
 
     from gapl.decision.policy import make_actor_critic
-    from gapl.envs import FEATURES
-    from gapl.grounder.model import GrounderConfig, build_grounder
-    from gapl.grounder.train import save_grounder
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenarios", nargs="+", default=["highway", "merge", "roundabout", "intersection"])
@@ -94,15 +96,19 @@ def main():
     p.add_argument("--ray", action="store_true", help="instead: collector.backend=ray with 1 and 2 actors against "
                    "the local multi_sync collector (2 workers), for --presets")
     p.add_argument("--presets", nargs="+", default=["wo_distiller", "gapl"], help="with --ray")
+    p.add_argument("--ratio-repeats", type=int, default=0, metavar="R",
+                   help="instead: R alternating multi_sync runs of plain PPO and GAPL per scenario, and the "
+                        "GAPL / plain ratio of each pair with their median")
     a = p.parse_args()
     if a.ray:
         return ray_table(a)
+    if a.ratio_repeats:
+        return ratio_table(a)
     tmp = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
     recipe = _recipe()
     rows = []
     for scenario in a.scenarios:
-        ckpt = tmp / f"g-{scenario}.pt"
-        save_grounder(ckpt, build_grounder(GrounderConfig()), {"scenario": scenario, "features": list(FEATURES)})
+        ckpt = _grounder(tmp, scenario)
         r = {}
         for preset in ("wo_distiller", "gapl"):
             for kind in ("single", "multi_sync"):
@@ -138,14 +144,50 @@ def main():
           f"p90 {sorted(ts)[int(0.9 * len(ts))]:.3f} ms |")
 
 
-def ray_table(a) -> None:
-    """Issue 18's training table: frames/s of ``collector.backend=ray`` (2 actors, 1 actor) and of the
-    local ``multi_sync`` collector (2 workers), interleaved per scenario and preset (Ray start-up
-    and the first batch left out, as above)."""
+def _grounder(tmp: Path, scenario: str) -> Path:
+    """A randomly initialised grounder checkpoint of the default size for ``scenario``."""
     from gapl.envs import FEATURES
     from gapl.grounder.model import GrounderConfig, build_grounder
     from gapl.grounder.train import save_grounder
 
+    ckpt = tmp / f"g-{scenario}.pt"
+    save_grounder(ckpt, build_grounder(GrounderConfig()), {"scenario": scenario, "features": list(FEATURES)})
+    return ckpt
+
+
+def ratio_table(a) -> None:
+    """Issue 15's GAPL / plain ratio under ``multi_sync``, on a noisy machine: ``--ratio-repeats`` pairs
+    of runs (plain PPO, then GAPL, alternating), the ratio of each pair and the median ratio."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench-ratio-"))
+    recipe = _recipe()
+    rows = []
+    for scenario in a.scenarios:
+        ckpt = _grounder(tmp, scenario)
+        pairs = []
+        for rep in range(a.ratio_repeats):
+            fps = {}
+            for preset in ("wo_distiller", "gapl"):
+                fps[preset] = train_fps(recipe, scenario, preset, "multi_sync", a.frames, tmp / f"r{rep}", ckpt)[0]
+            pairs.append((fps["wo_distiller"], fps["gapl"]))
+            print(f"{scenario} pair {rep + 1}: plain {pairs[-1][0]:.1f}, GAPL {pairs[-1][1]:.1f} frames/s, "
+                  f"GAPL / plain {pairs[-1][1] / pairs[-1][0]:.3f}", flush=True)
+        rows.append((scenario, pairs))
+    load = os.getloadavg()
+    print(f"\n{a.frames} training frames per run, multi_sync (2 workers), 4 envs, 256 frames per batch; load "
+          f"average at the end {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} on {os.cpu_count()} cores\n")
+    print("| scenario | pairs | plain frames/s (median) | GAPL frames/s (median) | GAPL / plain per pair | "
+          "median ratio |\n|---|---|---|---|---|---|")
+    for scenario, pairs in rows:
+        ratios = [g / p for p, g in pairs]
+        print(f"| {scenario} | {len(pairs)} | {statistics.median(p for p, _ in pairs):.1f} | "
+              f"{statistics.median(g for _, g in pairs):.1f} | {', '.join(f'{r:.2f}' for r in ratios)} | "
+              f"**{statistics.median(ratios):.2f}** |")
+
+
+def ray_table(a) -> None:
+    """Issue 18's training table: frames/s of ``collector.backend=ray`` (2 actors, 1 actor) and of the
+    local ``multi_sync`` collector (2 workers), interleaved per scenario and preset (Ray start-up
+    and the first batch left out, as above)."""
     tmp = Path(tempfile.mkdtemp(prefix="bench-ray-collector-"))
     recipe = _recipe()
     setups = {"local multi_sync, 2 workers": ("collector.workers=2",),
@@ -153,8 +195,7 @@ def ray_table(a) -> None:
               "ray, 1 actor": ("collector.backend=ray", "collector.workers=1")}
     rows = []
     for scenario in a.scenarios:
-        ckpt = tmp / f"g-{scenario}.pt"
-        save_grounder(ckpt, build_grounder(GrounderConfig()), {"scenario": scenario, "features": list(FEATURES)})
+        ckpt = _grounder(tmp, scenario)
         for preset in a.presets:
             r = {}
             for name, overrides in setups.items():
