@@ -513,6 +513,9 @@ def test_tiny_budget_end_to_end_then_resume_skips_finished_cells(tmp_path):
                      .splitlines()[0])
     assert rec["planner"] == "idm_mobil" and len(rec["trajectory"]) == rec["steps"] + 1
     assert list((tmp_path / "runs" / "train" / "merge").glob("gapl-*-s0/checkpoint.pt"))
+    # a Ray worker process runs several cells (runner.CELLS_PER_WORKER), each in its own worker.json
+    pids = [json.loads(p.read_text())["pid"] for p in (tmp_path / "runs").rglob("worker.json")]
+    assert len(pids) == 12 and len(set(pids)) < len(pids)
     # a rerun reuses every finished cell and rewrites the same tables
     t0 = time.time()
     res = subprocess.run(cli(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=300)
