@@ -607,7 +607,7 @@ def compose_gapl_ppo(tmp_path: Path, *overrides: str) -> dict:
     ("checkpoint_every=0", r"checkpoint_every=0 is out of range"),
     ("decision.alpha=1.5", r"decision.alpha=1.5 is out of range"),
     ("decision.top_n=7", r"decision.top_n=7 is out of range; allowed values: integers in \[1, 5\]"),
-    ("decision.utility_baseline=zero", r"utility_baseline='zero' is not allowed; allowed values: \['actions', 'none'\]"),
+    ("decision.utility_baseline=zero", r"utility_baseline='zero' is not allowed; allowed values: \['actions', 'best', 'none'\]"),
     ("grounder.lr=0", r"lr=0.0 is out of range"),
 ])
 def test_gapl_ppo_config_errors_before_any_work(tmp_path, override, match):

@@ -104,7 +104,8 @@ class DecisionConfig:
     """``decision:`` the Effect-Aware Decision Maker: utilities and the shaped reward (docs/decision.md)."""
 
     alpha: float = option(DISTILLER_ALPHA, "distiller weight in u_llm / u_gro", min=0.0, max=1.0)
-    utility_baseline: str = option("actions", "actions: psi(o[a]) - mean_b psi(o[b]); none: psi(o[a]) as written",
+    utility_baseline: str = option("actions", "actions: psi(o[a]) - mean_b psi(o[b]); best: psi(o[a]) - max_b psi(o[b]) "
+                                   "(<= 0); none: psi(o[a]) as written",
                                    choices=UTILITY_BASELINES)
     env_reward_norm: str = option("running", "Nor(r_env) in u_llm / u_gro: running (standardised, statistics of the "
                                   "training steps) | none (the raw r_env)", choices=ENV_REWARD_NORMS)

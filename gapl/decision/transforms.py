@@ -12,6 +12,7 @@ tensordict) and the env reward of the step (the output), and write:
   ``baseline="actions"`` (the default, see ``gapl.decision.utility.UTILITY_BASELINES``) the utility of the
   executed action is taken relative to the mean utility of the 5 actions in the same state, i.e.
   ``D(o^LLM[a]) - mean_b D(o^LLM[b])`` and ``psi(o^GRO[a]) - mean_b psi(o^GRO[b])``;
+  ``baseline="best"`` takes it relative to the best action's (``- max_b``, at most 0);
   ``baseline="none"`` is the paper's formula read literally.
 * ``ShapedRewardTransform``: ``reward = w_env r_env + w_llm u_llm + w_gro u_gro`` and the raw env
   reward under ``("gapl", "env_reward")``.

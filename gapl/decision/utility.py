@@ -16,11 +16,15 @@ Paper, "Grounding Distiller Module" and "Distiller Training":
 * ``L_Dis = mean over candidate actions of (D_theta(o^LLM) - sg(psi(o^GRO)))^2``.
 * **Baseline of the executed action's utility** (not in the paper; ``UTILITY_BASELINES``):
   ``"actions"`` (default) uses ``psi(o[a]) - mean_b psi(o[b])`` over the 5 actions of the same
-  state, ``"none"`` uses ``psi(o[a])`` as written. As written, psi is dominated by ``-20 o_P`` and
+  state, ``"best"`` uses ``psi(o[a]) - max_b psi(o[b])`` (at most 0: the executed action's regret, negated),
+  ``"none"`` uses ``psi(o[a])`` as written. As written, psi is dominated by ``-20 o_P`` and
   is about -7 per step in ordinary highway states, so a policy maximising it learns to end
   episodes early by crashing (measured, docs/decision.md). Subtracting a per-state baseline removes
   that level without changing which action the utility prefers in a state; whether the agent
-  survives is then decided by the env-reward terms, as in plain PPO.
+  survives is then decided by the env-reward terms, as in plain PPO. With ``"actions"`` following the
+  advice earns a positive reward at every step, which pays for making episodes long (a car that waits
+  until the time limit instead of arriving); with ``"best"`` following it earns 0 and the env reward alone
+  pays for arriving.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from torch import nn
 UTILITY_WEIGHTS = (20.0, 0.3, 0.2)
 """(w_P, w_E, w_C), Appendix A."""
 
-UTILITY_BASELINES = ("actions", "none")
+UTILITY_BASELINES = ("actions", "best", "none")
 """How the executed action's utility is referenced (module docstring): ``actions`` or ``none``."""
 
 ENV_REWARD_NORMS = ("running", "none")
@@ -53,10 +57,12 @@ def psi(effects: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, weights=UT
 
 def executed_utility(utilities: torch.Tensor, action: torch.Tensor, baseline: str = "actions") -> torch.Tensor:
     """Utility of the executed action: ``utilities [..., 5]`` at ``action [...]`` -> ``[...]``, minus the
-    mean over the 5 actions when ``baseline == "actions"``."""
+    mean over the 5 actions when ``baseline == "actions"``, minus their maximum when ``baseline == "best"``."""
     chosen = utilities.gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
     if baseline == "actions":
         return chosen - utilities.mean(-1)
+    if baseline == "best":
+        return chosen - utilities.amax(-1)
     if baseline == "none":
         return chosen
     raise ValueError(f"baseline={baseline!r}; allowed: {UTILITY_BASELINES}")

@@ -42,12 +42,16 @@ def test_executed_utility_baselines_hand_computed():
     torch.testing.assert_close(executed_utility(u, a, "actions"), torch.tensor([6.0, 0.0]))
     # a state-only offset changes the literal utility but not the relative one
     torch.testing.assert_close(executed_utility(u - 7.0, a, "actions"), executed_utility(u, a, "actions"))
+    # best: minus the largest (10 and -5): 0 for the best action, the regret negated for another
+    torch.testing.assert_close(executed_utility(u, a, "best"), torch.tensor([0.0, 0.0]))
+    torch.testing.assert_close(executed_utility(u, torch.tensor([1, 0]), "best"), torch.tensor([-8.0, 0.0]))
+    assert bool((executed_utility(u - 7.0, torch.tensor([0, 3]), "best") <= 0).all())
     with pytest.raises(ValueError, match="baseline='mean'"):
         executed_utility(u, a, "mean")
 
 
 def test_distiller_transform_rejects_unknown_baseline():
-    with pytest.raises(ConfigError, match=r"baseline='zero'.*'actions', 'none'"):
+    with pytest.raises(ConfigError, match=r"baseline='zero'.*'actions', 'best', 'none'"):
         DistillerTransform(Distiller(MEAN, STD), baseline="zero")
 
 
