@@ -116,9 +116,7 @@ def main():
                 print(f"{scenario} {preset} {kind}: {r[preset, kind][0]:.1f} frames/s "
                       f"(start-up + first batch {r[preset, kind][1]:.1f} s)", flush=True)
         rows.append((scenario, r))
-    load = os.getloadavg()
-    print(f"\n{a.frames} training frames per run, 4 envs, 256 frames per batch; load average at the end "
-          f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1/5/15 min) on {os.cpu_count()} cores\n")
+    print(_setup_line(a.frames, ""))
     print("| scenario | plain, single | plain, multi_sync | speed-up | GAPL, single | GAPL, multi_sync | speed-up "
           "| GAPL / plain (multi_sync) |\n|---|---|---|---|---|---|---|---|")
     for scenario, r in rows:
@@ -142,6 +140,13 @@ def main():
             ts.append((time.perf_counter() - t) * 1e3)
     print(f"\n| actor decision latency, batch 1, 1 thread | median {statistics.median(ts):.3f} ms | "
           f"p90 {sorted(ts)[int(0.9 * len(ts))]:.3f} ms |")
+
+
+def _setup_line(frames: int, collector: str) -> str:
+    """The line under a table: the runs' sizes and the load average when they ended."""
+    load = os.getloadavg()
+    return (f"\n{frames} training frames per run, {collector}4 envs, 256 frames per batch; load average at the end "
+            f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1/5/15 min) on {os.cpu_count()} cores\n")
 
 
 def _grounder(tmp: Path, scenario: str) -> Path:
@@ -172,9 +177,7 @@ def ratio_table(a) -> None:
             print(f"{scenario} pair {rep + 1}: plain {pairs[-1][0]:.1f}, GAPL {pairs[-1][1]:.1f} frames/s, "
                   f"GAPL / plain {pairs[-1][1] / pairs[-1][0]:.3f}", flush=True)
         rows.append((scenario, pairs))
-    load = os.getloadavg()
-    print(f"\n{a.frames} training frames per run, multi_sync (2 workers), 4 envs, 256 frames per batch; load "
-          f"average at the end {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} on {os.cpu_count()} cores\n")
+    print(_setup_line(a.frames, "multi_sync (2 workers), "))
     print("| scenario | pairs | plain frames/s (median) | GAPL frames/s (median) | GAPL / plain per pair | "
           "median ratio |\n|---|---|---|---|---|---|")
     for scenario, pairs in rows:
@@ -203,9 +206,7 @@ def ray_table(a) -> None:
                 print(f"{scenario} {preset} {name}: {r[name][0]:.1f} frames/s (start-up + first batch "
                       f"{r[name][1]:.1f} s)", flush=True)
             rows.append((scenario, preset, r))
-    load = os.getloadavg()
-    print(f"\n{a.frames} training frames per run, 4 envs, 256 frames per batch; load average at the end "
-          f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1/5/15 min) on {os.cpu_count()} cores\n")
+    print(_setup_line(a.frames, ""))
     print("| scenario | preset | local multi_sync, 2 workers | ray, 2 actors | ray, 1 actor | ray 2 / local | "
           "ray 2 / ray 1 | start-up + 1st batch (local / ray 2) |\n|---|---|---|---|---|---|---|---|")
     for scenario, preset, r in rows:
