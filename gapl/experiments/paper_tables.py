@@ -20,7 +20,7 @@ with a ``result.json`` written atomically when it finishes:
   reward (:func:`gapl.evaluation.shaped_return.run`; ``recipes/shaped_return.py``).
 
 Cells shared by several tables (GAPL on highway is in Tables 1 and 2, Fig. 3 at L = 10 and
-Appendix F's blue) are one cell. Cells run as Ray tasks, up to 16 per worker process
+Appendix F's blue) are one cell. Cells run as Ray tasks, up to ``CELLS_PER_WORKER`` per worker process
 (:mod:`gapl.experiments.runner`), on an embedded Ray with ``workers`` CPUs or on the cluster at
 ``cluster.address`` (:mod:`gapl.experiments.ray_cluster`); a rerun skips finished cells, continues
 killed training runs from their checkpoint and refuses a cell directory made with another config. Then the report
