@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gapl.actions import ACTION_NAMES
 from gapl.config import (
     ConfigError,
     check_choice,
@@ -101,10 +102,16 @@ def check_curve_settings(every_frames: Any, curve_episodes: Any, frames_per_batc
 
 # ------------------------------------------------------------------------------ one run's curve
 
+def _share_field(name: str) -> str:
+    return f"share_{name}"
+
+
 CURVE_FIELDS = ("batch", "frames", "episodes", "success_rate", "collision_rate", "return_env", "return_shaped",
-                "mean_speed", "progress", "action_entropy")
+                "mean_speed", "progress", "action_entropy", *(_share_field(a) for a in ACTION_NAMES))
 """Columns of ``curve.csv``: the PPO batches and training frames done, then the evaluation's
-metrics (rates over the episodes, the others means over them; ``docs/metrics.md``)."""
+metrics (rates over the episodes, the others means over them; ``docs/metrics.md``), then the share of
+each action among the evaluation's executed actions (``share_<ACTION>``, empty in files written before
+these columns existed)."""
 
 
 def curve_due(frames: int, every_frames: int) -> bool:
@@ -114,7 +121,8 @@ def curve_due(frames: int, every_frames: int) -> bool:
 
 def curve_row(batch: int, frames: int, episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """One curve point from the main job's evaluation episodes (:func:`gapl.decision.train.evaluate_policy`'s records:
-    ``crashed``, ``success``, ``return_env``, ``return_shaped``, ``mean_speed``, ``progress``, ``action_entropy``)."""
+    ``crashed``, ``success``, ``return_env``, ``return_shaped``, ``mean_speed``, ``progress``, ``action_entropy``
+    and the executed actions, pooled into ``share_<ACTION>``)."""
     from gapl.evaluation.metrics import driving_summary
 
     n = len(episodes)
@@ -122,10 +130,12 @@ def curve_row(batch: int, frames: int, episodes: Sequence[dict[str, Any]]) -> di
         raise ValueError("a curve point needs at least one evaluation episode")
     drive = driving_summary(episodes)
     mean = lambda key: sum(float(e[key]) for e in episodes) / n  # noqa: E731
+    shares = drive["actions"]["fractions"]
     return {"batch": int(batch), "frames": int(frames), "episodes": n, "success_rate": drive["success_rate"],
             "collision_rate": sum(bool(e["crashed"]) for e in episodes) / n, "return_env": mean("return_env"),
             "return_shaped": mean("return_shaped"), "mean_speed": drive["mean_speed"]["mean"],
-            "progress": drive["progress"]["mean"], "action_entropy": drive["action_entropy"]["mean"]}
+            "progress": drive["progress"]["mean"], "action_entropy": drive["action_entropy"]["mean"],
+            **{_share_field(a): f for a, f in zip(ACTION_NAMES, shares)}}
 
 
 def curve_csv_bytes(rows: Sequence[dict[str, Any]]) -> bytes:
@@ -172,7 +182,11 @@ BASELINE_LABELS = {"idm_mobil": "IDM/MOBIL", "rollout": "rollout (top_k=5)"}
 
 PLOT_METRICS = (("success_rate", "success rate"), ("collision_rate", "collision rate"),
                 ("return_env", "env return"), ("mean_speed", "mean speed [m/s]"))
-"""Metrics aggregated over seeds, drawn and written to ``curves-<scenario>.csv``."""
+"""Metrics drawn in ``curves-<scenario>.png``."""
+
+SUMMARY_METRICS = (*(m for m, _ in PLOT_METRICS), "progress", *(_share_field(a) for a in ACTION_NAMES))
+"""Metrics aggregated over seeds and written to ``curves-<scenario>.csv``: the drawn ones, progress [m] and the
+action shares."""
 
 SCENARIOS = ("highway", "merge", "roundabout", "intersection")
 
@@ -495,7 +509,7 @@ def mean_ci(values: Sequence[float]) -> tuple[float | None, float | None, float 
     return stat["mean"], (ci[0] if ci else None), (ci[1] if ci else None)
 
 
-def aggregate(curves: dict[int, list[dict[str, Any]]], metrics: Sequence[str] = tuple(m for m, _ in PLOT_METRICS)
+def aggregate(curves: dict[int, list[dict[str, Any]]], metrics: Sequence[str] = SUMMARY_METRICS
               ) -> list[dict[str, Any]]:
     """Per frame (every frame that any seed evaluated, in order): ``seeds`` (how many have the point) and
     ``<metric>_mean``, ``<metric>_lo``, ``<metric>_hi`` (the t interval over the seeds' values)."""
@@ -554,9 +568,11 @@ def load_baselines(cfg: CurvesConfig, scenario: str) -> dict[str, dict[str, floa
             continue
         s = json.loads(path.read_text())
         ep = s.get("episodes", {})
+        shares = (s.get("actions") or {}).get("fractions") or [None] * len(ACTION_NAMES)
         out[b] = {"success_rate": s.get("success_rate"), "collision_rate": s.get("collision_rate"),
                   "return_env": ep.get("env_return", {}).get("mean"), "mean_speed": ep.get("mean_speed", {}).get("mean"),
-                  "episodes": s.get("n_episodes")}
+                  "progress": ep.get("progress", {}).get("mean"), "episodes": s.get("n_episodes"),
+                  **{_share_field(a): f for a, f in zip(ACTION_NAMES, shares)}}
     return out
 
 
@@ -572,20 +588,22 @@ def scenario_table(curves: dict[str, dict[int, list[dict[str, Any]]]], baselines
         rows += [{"kind": "curve", "name": variant, **r} for r in means[variant]]
     for b, vals in baselines.items():
         rows.append({"kind": "baseline", "name": b, "frames": None, "seeds": None,
-                     **{f"{m}_mean": vals.get(m) for m, _ in PLOT_METRICS}})
+                     **{f"{m}_mean": vals.get(m) for m in SUMMARY_METRICS}})
     ppo_final = means["ppo"][-1]["success_rate_mean"] if "ppo" in means else None
     summary: dict[str, Any] = {"ppo_final_success": ppo_final, "variants": {}}
     for variant, per_seed in curves.items():
         finals = [rows_[-1].get("success_rate") for rows_ in per_seed.values()]
+        last = means[variant][-1]
         summary["variants"][variant] = {
-            "seeds": len(per_seed), "last_frames": means[variant][-1]["frames"],
+            "seeds": len(per_seed), "last_frames": last["frames"],
             "final_success": mean_ci(finals),
+            "final": {m: last[f"{m}_mean"] for m in SUMMARY_METRICS},
             "auc_success": mean_ci([auc(r) for r in per_seed.values()]),
             "frames_to_ppo_final": frames_to_reach(means[variant], ppo_final)}
     return rows, summary
 
 
-CSV_COLUMNS = ("kind", "name", "frames", "seeds", *(f"{m}_{s}" for m, _ in PLOT_METRICS for s in ("mean", "lo", "hi")))
+CSV_COLUMNS = ("kind", "name", "frames", "seeds", *(f"{m}_{s}" for m in SUMMARY_METRICS for s in ("mean", "lo", "hi")))
 
 
 def _fmt(v: float | None, digits: int = 3) -> str:
@@ -615,13 +633,31 @@ def markdown(scenario: str, summary: dict[str, Any], baselines: dict[str, dict[s
                      _fmt_ci(v["auc_success"]), "not reached" if reach is None else str(reach)])
     lines.append(markdown_table(["variant", "seeds", "frames", "final success", "AUC success",
                                  "frames to PPO's final success"], body))
+    head = ["success", "CR", "progress [m]", "speed [m/s]", "env return", "actions"]
+
+    def driving(v: dict[str, Any]) -> list[str]:
+        return [_fmt(v.get("success_rate")), _fmt(v.get("collision_rate")), _fmt(v.get("progress"), 1),
+                _fmt(v.get("mean_speed"), 2), _fmt(v.get("return_env"), 2), _shares_text(v)]
+
+    lines += ["", "At the last point (means over seeds; actions: shares of the evaluation's executed actions):", ""]
+    lines.append(markdown_table(["variant", *head], [[VARIANT_LABELS.get(variant, variant), *driving(v["final"])]
+                                                     for variant, v in summary["variants"].items()]))
     if baselines:
         lines += ["", "Baselines on the same evaluation episodes (`recipes/evaluate.py seeds=[10000]`):", ""]
-        lines.append(markdown_table(["baseline", "episodes", "success", "CR", "env return", "speed [m/s]"],
-                                    [[BASELINE_LABELS.get(b, b), v["episodes"], _fmt(v["success_rate"]),
-                                      _fmt(v["collision_rate"]), _fmt(v["return_env"], 2), _fmt(v["mean_speed"], 2)]
+        lines.append(markdown_table(["baseline", "episodes", *head],
+                                    [[BASELINE_LABELS.get(b, b), v["episodes"], *driving(v)]
                                      for b, v in baselines.items()]))
     return "\n".join(lines) + "\n"
+
+
+def _shares_text(values: dict[str, Any], top: int = 3) -> str:
+    """``"FASTER 67 %, SLOWER 33 %"``: the ``top`` largest ``share_<ACTION>`` of ``values``; ``n/a`` without them."""
+    shares = [(a, values.get(_share_field(a))) for a in ACTION_NAMES]
+    shares = [(a, f) for a, f in shares if f is not None]
+    if not shares:
+        return "n/a"
+    shares.sort(key=lambda af: -af[1])
+    return ", ".join(f"{a} {100 * f:.0f} %" for a, f in shares[:top] if f > 0.005) or "n/a"
 
 
 def plot(scenario: str, rows: Sequence[dict[str, Any]], path: Path) -> None:

@@ -18,6 +18,7 @@ import pytest
 import torch
 from recipe_calls import exit_2_stderr
 
+from gapl.actions import ACTION_NAMES
 from gapl.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -68,6 +69,8 @@ def test_curve_rows_at_the_requested_frames_and_the_same_policy_as_without(stage
     for r in got:
         assert r["episodes"] == "1" and 0.0 <= float(r["success_rate"]) <= 1.0 and float(r["mean_speed"]) > 0
         assert float(r["collision_rate"]) in (0.0, 1.0) and float(r["action_entropy"]) >= 0
+        shares = [float(r[f"share_{name}"]) for name in ACTION_NAMES]  # the executed actions' shares
+        assert min(shares) >= 0 and sum(shares) == pytest.approx(1.0)
     a = torch.load(with_curve / "checkpoint.pt", weights_only=False)
     b = torch.load(without / "checkpoint.pt", weights_only=False)
     assert [r["frames"] for r in a["curve"]] == [0, 16, 32]
@@ -159,7 +162,8 @@ def write_curve(path: Path, points: list[tuple[int, float, float, float, float]]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(curve_csv_bytes([
         {"batch": f // 8, "frames": f, "episodes": 2, "success_rate": s, "collision_rate": c, "return_env": r,
-         "return_shaped": 0.0, "mean_speed": v, "progress": 1.0, "action_entropy": 0.5} for f, s, c, r, v in points]))
+         "return_shaped": 0.0, "mean_speed": v, "progress": 1.0, "action_entropy": 0.5,
+         "share_FASTER": s, "share_SLOWER": 1 - s} for f, s, c, r, v in points]))
 
 
 def curves_cfg(tmp_path: Path, **extra):
@@ -191,7 +195,8 @@ def test_aggregation_of_hand_made_curves_gives_known_means_cis_and_auc(tmp_path)
     (runs / "idm_mobil").mkdir(parents=True)
     (runs / "idm_mobil" / "summary.json").write_text(json.dumps({
         "n_episodes": 2, "seeds": [10000], "success_rate": 0.5, "collision_rate": 0.25,
-        "episodes": {"env_return": {"mean": 7.0}, "mean_speed": {"mean": 21.0}}}))
+        "episodes": {"env_return": {"mean": 7.0}, "mean_speed": {"mean": 21.0}, "progress": {"mean": 55.0}},
+        "actions": {"fractions": [0.0, 0.75, 0.0, 0.25, 0.0]}}))
     summary = write_outputs(cfg)["merge"]
     t2 = 4.302652729911275  # Student t, 0.975 quantile, 2 degrees of freedom
     out = {(r["name"], r["frames"]): r for r in csv.DictReader(open(tmp_path / "out" / "curves-merge.csv"))}
@@ -215,8 +220,14 @@ def test_aggregation_of_hand_made_curves_gives_known_means_cis_and_auc(tmp_path)
     assert (lo, hi) == pytest.approx((sum(gapl_aucs) / 3 - half, sum(gapl_aucs) / 3 + half))
     assert summary["ppo_final_success"] == pytest.approx(0.5)
     assert v["gapl"]["frames_to_ppo_final"] == 8 and v["ppo"]["frames_to_ppo_final"] == 8
+    assert float(out[("gapl", "16")]["share_FASTER_mean"]) == pytest.approx(0.75)
+    assert float(out[("idm_mobil", "")]["progress_mean"]) == 55.0
+    assert v["gapl"]["final"]["share_SLOWER"] == pytest.approx(0.25) and v["ppo"]["final"]["progress"] == 1.0
     md = (tmp_path / "out" / "curves.md").read_text()
     assert "## merge" in md and "GAPL" in md and "IDM/MOBIL" in md
+    # the last point's driving table and the baselines': success, CR, progress, speed, return, actions
+    assert "| GAPL | 0.750 | 0.250 | 1.0 | 20.75 | 7.50 | FASTER 75 %, SLOWER 25 % |" in md
+    assert "| IDM/MOBIL | 2 | 0.500 | 0.250 | 55.0 | 21.00 | 7.00 | IDLE 75 %, FASTER 25 % |" in md
     assert (tmp_path / "out" / "curves-merge.png").stat().st_size > 10_000
 
 
