@@ -349,8 +349,8 @@ class _WorkerEnv:
     """Picklable factory of one worker's env (``multi_sync`` process or ``backend=ray`` actor):
     ``SerialEnv`` of its envs + the env-side stages, with its own LLM evaluator when ``llm`` is true.
     ``multi_sync`` passes ``counters``: the evaluator writes its counters into row ``row`` of that
-    float64 memmap after every ``evaluate`` (the main process adds them up between batches, when
-    workers are idle); a Ray actor's counters are read from its env instead (``counters=None``:
+    float64 memmap after every ``evaluate``, without a flush (the main process reads the file between
+    batches, when workers are idle); a Ray actor's counters are read from its env instead (``counters=None``:
     :meth:`TrainingCollection._gather_counters`)."""
 
     def __init__(self, cfg, grounder_checkpoint, num_envs: int, seed: int | None,
@@ -370,16 +370,18 @@ class _WorkerEnv:
             # the failure-ratio check runs in the main process over each batch's states (TrainingCollection)
             evaluator = LLMEffectEvaluator(dataclasses.replace(self.cfg.llm, max_failure_ratio=1.0))
         if self.counters is not None:
-            table = np.memmap(self.counters, dtype=np.float64, mode="r+", shape=(self.n_rows, len(_counter_fields())))
-            evaluate, row = evaluator.evaluate, self.row
+            # A shared mapping: the main process's read of the file sees these writes through the page cache
+            # without an msync (a flush per step was a fifth of the LLM stage in a py-spy profile of a worker).
+            table = np.memmap(self.counters, dtype=np.float64, mode="r+",
+                              shape=(self.n_rows, len(_counter_fields()))).view(np.ndarray)
+            evaluate, row, names = evaluator.evaluate, self.row, _counter_fields()
 
             def evaluate_and_report(online_data, horizon):
                 try:
                     return evaluate(online_data, horizon)
                 finally:
                     c = evaluator.counters
-                    table[row] = [float(getattr(c, f)) for f in _counter_fields()]
-                    table.flush()
+                    table[row] = [float(getattr(c, f)) for f in names]
 
             evaluator.evaluate = evaluate_and_report
         return make_gapl_env_from_config(self.cfg, self.grounder_checkpoint, None, None, evaluator,
