@@ -184,6 +184,9 @@ PLOT_METRICS = (("success_rate", "success rate"), ("collision_rate", "collision 
                 ("return_env", "env return"), ("mean_speed", "mean speed [m/s]"))
 """Metrics drawn in ``curves-<scenario>.png``."""
 
+RATE_METRICS = ("success_rate", "collision_rate")
+"""Metrics in [0, 1]: their drawn bands are clipped to it (``curves-<scenario>.csv`` keeps the t interval)."""
+
 SUMMARY_METRICS = (*(m for m, _ in PLOT_METRICS), "progress", *(_share_field(a) for a in ACTION_NAMES))
 """Metrics aggregated over seeds and written to ``curves-<scenario>.csv``: the drawn ones, progress [m] and the
 action shares."""
@@ -677,6 +680,8 @@ def plot(scenario: str, rows: Sequence[dict[str, Any]], path: Path) -> None:
             line, = ax.plot(x, [r[f"{m}_mean"] for r in pts], marker=".", label=VARIANT_LABELS.get(name, name),
                             color=f"C{i}")
             band = [(r["frames"], r[f"{m}_lo"], r[f"{m}_hi"]) for r in pts if r[f"{m}_lo"] is not None]
+            if m in RATE_METRICS:  # a t interval of a rate can leave [0, 1]; draw the part inside it
+                band = [(f, max(lo, 0.0), min(hi, 1.0)) for f, lo, hi in band]
             if band:
                 ax.fill_between([b[0] for b in band], [b[1] for b in band], [b[2] for b in band],
                                 color=line.get_color(), alpha=0.2, linewidth=0)
