@@ -18,7 +18,10 @@ Also the actor's decision latency at batch 1 (one observation stack [4, N, 5]), 
     python bench/bench_pipeline.py --ratio-repeats R [--scenarios highway] [--frames 768]
 
 instead runs plain PPO and GAPL under ``multi_sync`` alternately R times per scenario and prints the
-GAPL / plain ratio of each pair and their median (one pair's ratio moves with the machine's load).
+GAPL / plain ratio of each pair and their median (one pair's ratio moves with the machine's load), and
+the steady-state CPU time per frame of the main process and its workers (``/proc``; the host's other
+guests do not move it as they move wall time): plain CPU / GAPL CPU is the ratio a CPU-bound run would
+reach with both cores kept busy.
 
     python bench/bench_pipeline.py --ray [--scenarios highway] [--presets wo_distiller gapl]
 
@@ -41,14 +44,31 @@ warnings.filterwarnings("ignore")
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _cpu_seconds() -> float:
+    """CPU time (user + system) of this process and of its live ``multiprocessing`` children (the
+    ``multi_sync`` workers), from ``/proc``; 0 for a child that has gone. Unlike wall time it does not
+    count the time the host gives to other guests, so it is the steadier measure on a shared VM."""
+    import multiprocessing
+
+    tick = os.sysconf("SC_CLK_TCK")
+    total = time.process_time()
+    for child in multiprocessing.active_children():
+        try:
+            fields = Path(f"/proc/{child.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime (fields 14 and 15 of stat)
+    return total
+
+
 class _Clock:
-    """A ``gapl.decision.train.train`` logger that notes when each batch ends."""
+    """A ``gapl.decision.train.train`` logger that notes when each batch ends (wall clock and CPU time)."""
 
     def __init__(self):
-        self.marks: list[tuple[int, float]] = []
+        self.marks: list[tuple[int, float, float]] = []
 
     def log(self, row, step):
-        self.marks.append((int(step), time.perf_counter()))
+        self.marks.append((int(step), time.perf_counter(), _cpu_seconds()))
 
     def close(self):
         pass
@@ -61,9 +81,10 @@ def _recipe():
 
 
 def train_fps(recipe, scenario: str, preset: str, kind: str, frames: int, tmp: Path, ckpt: Path,
-              *collector: str) -> tuple[float, float]:
-    """(steady-state training frames/s, seconds from the start to the end of the first batch);
-    ``collector``: more ``collector.*`` overrides (e.g. ``collector.backend=ray``)."""
+              *collector: str) -> tuple[float, float, float]:
+    """(steady-state training frames/s, seconds from the start to the end of the first batch, steady-state
+    CPU ms per frame of the main process and its local workers); ``collector``: more ``collector.*``
+    overrides (e.g. ``collector.backend=ray``, whose actors' CPU time is not counted)."""
     import torch
     from omegaconf import OmegaConf
 
@@ -81,8 +102,8 @@ def train_fps(recipe, scenario: str, preset: str, kind: str, frames: int, tmp: P
     clock = _Clock()
     t0 = time.perf_counter()
     recipe.train(cfg, ckpt, (torch.zeros(4), torch.ones(4)), run, logger=clock)
-    (f0, t1), (f1, t2) = clock.marks[0], clock.marks[-1]
-    return (f1 - f0) / (t2 - t1), t1 - t0
+    (f0, t1, c1), (f1, t2, c2) = clock.marks[0], clock.marks[-1]
+    return (f1 - f0) / (t2 - t1), t1 - t0, 1e3 * (c2 - c1) / (f1 - f0)
 
 
 def main():
@@ -168,23 +189,28 @@ def ratio_table(a) -> None:
     rows = []
     for scenario in a.scenarios:
         ckpt = _grounder(tmp, scenario)
-        pairs = []
+        pairs, cpu = [], []
         for rep in range(a.ratio_repeats):
-            fps = {}
+            fps, ms = {}, {}
             for preset in ("wo_distiller", "gapl"):
-                fps[preset] = train_fps(recipe, scenario, preset, "multi_sync", a.frames, tmp / f"r{rep}", ckpt)[0]
+                fps[preset], _, ms[preset] = train_fps(recipe, scenario, preset, "multi_sync", a.frames,
+                                                       tmp / f"r{rep}", ckpt)
             pairs.append((fps["wo_distiller"], fps["gapl"]))
+            cpu.append((ms["wo_distiller"], ms["gapl"]))
             print(f"{scenario} pair {rep + 1}: plain {pairs[-1][0]:.1f}, GAPL {pairs[-1][1]:.1f} frames/s, "
-                  f"GAPL / plain {pairs[-1][1] / pairs[-1][0]:.3f}", flush=True)
-        rows.append((scenario, pairs))
+                  f"GAPL / plain {pairs[-1][1] / pairs[-1][0]:.3f}; CPU ms per frame plain {cpu[-1][0]:.2f}, "
+                  f"GAPL {cpu[-1][1]:.2f}", flush=True)
+        rows.append((scenario, pairs, cpu))
     print(_setup_line(a.frames, "multi_sync (2 workers), "))
     print("| scenario | pairs | plain frames/s (median) | GAPL frames/s (median) | GAPL / plain per pair | "
-          "median ratio |\n|---|---|---|---|---|---|")
-    for scenario, pairs in rows:
+          "median ratio | CPU ms per frame, plain / GAPL (medians) | plain CPU / GAPL CPU |\n"
+          "|---|---|---|---|---|---|---|---|")
+    for scenario, pairs, cpu in rows:
         ratios = [g / p for p, g in pairs]
+        cp, cg = statistics.median(p for p, _ in cpu), statistics.median(g for _, g in cpu)
         print(f"| {scenario} | {len(pairs)} | {statistics.median(p for p, _ in pairs):.1f} | "
               f"{statistics.median(g for _, g in pairs):.1f} | {', '.join(f'{r:.2f}' for r in ratios)} | "
-              f"**{statistics.median(ratios):.2f}** |")
+              f"**{statistics.median(ratios):.2f}** | {cp:.2f} / {cg:.2f} | {cp / cg:.2f} |")
 
 
 def ray_table(a) -> None:
