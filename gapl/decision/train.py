@@ -198,7 +198,9 @@ def train(cfg: TrainRunConfig, grounder_ckpt: Path | None, stats, out: Path, *, 
         # Create loss and optimizer: L = lambda_PPO L_PPO + lambda_Dis L_Dis in one Adam step
         loss_mod = ClipPPOLoss(actor, critic, clip_epsilon=p.clip, entropy_coeff=p.entropy,
                                normalize_advantage=True, loss_critic_type="smooth_l1")
-        gae = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=critic, average_gae=False)
+        # deactivate_vmap: the critic on the batch and on its next states as two calls instead of under vmap,
+        # which has no batching rule for CPU attention (the same values, about a third less time)
+        gae = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=critic, average_gae=False, deactivate_vmap=True)
         optim = torch.optim.Adam([{"params": loss_mod.parameters(), "lr": p.lr},
                                   {"params": distiller.parameters(), "lr": p.distiller_lr}])
 
