@@ -19,9 +19,9 @@ Also the actor's decision latency at batch 1 (one observation stack [4, N, 5]), 
 
 instead runs plain PPO and GAPL under ``multi_sync`` alternately R times per scenario and prints the
 GAPL / plain ratio of each pair and their median (one pair's ratio moves with the machine's load), and
-the steady-state CPU time per frame of the main process and its workers (``/proc``; the host's other
-guests do not move it as they move wall time): plain CPU / GAPL CPU is the ratio a CPU-bound run would
-reach with both cores kept busy.
+the steady-state CPU time per frame of the main process and its workers (``/proc``): plain CPU / GAPL CPU
+is the ratio a CPU-bound run would reach with both cores kept busy. On a shared VM the CPU time per frame
+moves too (docs/benchmarks.md), so read medians over pairs either way.
 
     python bench/bench_pipeline.py --ray [--scenarios highway] [--presets wo_distiller gapl]
 
@@ -46,8 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _cpu_seconds() -> float:
     """CPU time (user + system) of this process and of its live ``multiprocessing`` children (the
-    ``multi_sync`` workers), from ``/proc``; 0 for a child that has gone. Unlike wall time it does not
-    count the time the host gives to other guests, so it is the steadier measure on a shared VM."""
+    ``multi_sync`` workers), from ``/proc``; a child that has gone counts 0."""
     import multiprocessing
 
     tick = os.sysconf("SC_CLK_TCK")

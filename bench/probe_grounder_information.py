@@ -44,8 +44,9 @@ N_HIDDEN_OTHERS = 9
 
 
 def _hidden(core) -> np.ndarray:
-    """The ego's target speed, speed index, route length; per nearest other vehicle: target speed, lane,
-    remaining route, destination code (0 where absent)."""
+    """The ego's speed index, target speed, route length; per nearest other vehicle: target speed, lane,
+    remaining route, and a destination code numbered in order of appearance within this state (zeros
+    where absent)."""
     ego = core.vehicle
     others = sorted((v for v in core.road.vehicles if v is not ego),
                     key=lambda v: float(np.linalg.norm(v.position - ego.position)))[:N_HIDDEN_OTHERS]

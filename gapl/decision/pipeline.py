@@ -370,8 +370,8 @@ class _WorkerEnv:
             # the failure-ratio check runs in the main process over each batch's states (TrainingCollection)
             evaluator = LLMEffectEvaluator(dataclasses.replace(self.cfg.llm, max_failure_ratio=1.0))
         if self.counters is not None:
-            # A shared mapping: the main process's read of the file sees these writes through the page cache
-            # without an msync (a flush per step was a fifth of the LLM stage in a py-spy profile of a worker).
+            # A shared mapping: the main process's read of the file sees these writes through the page cache,
+            # so no msync per step (one costs about a fifth of the LLM stage: docs/benchmarks.md).
             table = np.memmap(self.counters, dtype=np.float64, mode="r+",
                               shape=(self.n_rows, len(_counter_fields()))).view(np.ndarray)
             evaluate, row, names = evaluator.evaluate, self.row, _counter_fields()

@@ -36,7 +36,7 @@ UTILITY_WEIGHTS = (20.0, 0.3, 0.2)
 """(w_P, w_E, w_C), Appendix A."""
 
 UTILITY_BASELINES = ("actions", "best", "none")
-"""How the executed action's utility is referenced (module docstring): ``actions`` or ``none``."""
+"""How the executed action's utility is referenced (module docstring): ``actions``, ``best`` or ``none``."""
 
 ENV_REWARD_NORMS = ("running", "none")
 """``Nor(r_env)`` in the utilities: ``running`` (:class:`RunningNorm`'s statistics) or ``none`` (the raw reward)."""
