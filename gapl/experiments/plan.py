@@ -154,11 +154,13 @@ BUDGET_DEFAULTS: dict[str, dict[str, Any]] = {
         "envsens": {"scenario": "highway", "seeds": [0], "eval_episodes": 1, "methods": ["idm_mobil"],
                     "grid_methods": [], "grid": {"lanes_count": [2, 4], "vehicles_density": [2]}},
     },
-    # fits in 2 hours here (measured without envsens: docs/paper_tables.md; ~1.7 h with it by the estimate)
+    # fits in 2 hours here (317 cells, 92 min measured: docs/paper_tables.md)
     "small": {
-        "seeds": [0, 1],  # Tables 1, 2 (and 4)
-        "sensitivity_seeds": [0],  # Table 3, Fig. 3, Appendix F: one seed (no std); [0, 1] adds ~14 min (estimate)
-        "frames": 2048,  # 8 PPO iterations of 256 frames (4096 frames: over 2 h here)
+        "seeds": [0, 1, 2],  # Tables 1, 2 (and 4)
+        "sensitivity_seeds": [0, 1],  # Table 3, Fig. 3, Appendix F
+        # 16 PPO iterations of 256 frames: plain PPO's success curve is flat from 4,096 frames on highway, merge
+        # and intersection (docs/learning_curves.md)
+        "frames": 4096,
         "frames_per_batch": 256,
         "num_envs": 4,  # paper, Appendix A
         "eval_episodes": 8,
@@ -182,7 +184,7 @@ BUDGET_DEFAULTS: dict[str, dict[str, Any]] = {
                     "methods": ["gapl", "ppo", "idm_mobil", "rollout"], "grid_methods": ["gapl", "ppo"],
                     "grid": {"lanes_count": [2, 3, 4], "vehicles_density": [2, 3]}},
     },
-    # Appendix A sizes; 920 cells, ~16 days wall here by the estimate
+    # Appendix A sizes; 920 cells, ~11 days wall here by the estimate
     "paper": {
         "seeds": [0, 1, 2, 3, 4],
         "sensitivity_seeds": [0, 1, 2, 3, 4],
@@ -432,29 +434,32 @@ ESTIMATE_SCENARIO_FIELDS = ("train_frames_per_s", "warmup_samples_per_s", "env_s
 
 @dataclass(frozen=True)
 class EstimateConfig:
-    """``estimate:`` single-cell speeds on this machine (2 cores), used only for the time estimate printed before
-    work (``docs/paper_tables.md`` says where each number comes from)."""
+    """``estimate:`` cell speeds on this machine (2 cores), measured on the small budget's cells running two at a
+    time (``workers=2``), used only for the time estimate printed before work (``docs/paper_tables.md`` says where
+    each number comes from)."""
 
-    train_frames_per_s: dict = option(default_factory=lambda: {"highway": 30, "merge": 42, "roundabout": 24,
-                                                               "intersection": 16},
+    train_frames_per_s: dict = option(default_factory=lambda: {"highway": 38, "merge": 38, "roundabout": 32,
+                                                               "intersection": 20},
                                       doc="PPO frames per second of a training cell per scenario (4 envs, GAPL "
                                           "stack; plain PPO: x1.2)")
-    warmup_samples_per_s: dict = option(default_factory=lambda: {"highway": 18, "merge": 40, "roundabout": 12,
-                                                                 "intersection": 7.9},
+    warmup_samples_per_s: dict = option(default_factory=lambda: {"highway": 24, "merge": 27, "roundabout": 17,
+                                                                 "intersection": 8.6},
                                         doc="warm-up samples per second per scenario (L = 10, 2 workers; x 10 / L)")
-    env_steps_per_s: dict = option(default_factory=lambda: {"highway": 45, "merge": 70, "roundabout": 38,
-                                                            "intersection": 25},
+    env_steps_per_s: dict = option(default_factory=lambda: {"highway": 90, "merge": 140, "roundabout": 80,
+                                                            "intersection": 50},
                                    doc="evaluation decision steps per second per scenario, one core (rollout: "
                                        "/ (1 + 3 L))")
     episode_steps: dict = option(default_factory=lambda: {"highway": 30, "merge": 20, "roundabout": 11,
                                                           "intersection": 13},
                                  doc="decision steps of a full episode per scenario (capped by eval_max_steps)")
-    score_steps_per_s: float = option(25.0, "shaped-return replay steps per second (recipes/shaped_return.py): "
-                                            "measured 11 s per small-budget cell", min=0.0, min_inclusive=False)
-    cell_start_s: float = option(10.0, "seconds per cell for process start, imports, env construction", min=0.0)
-    grounder_s: float = option(45.0, "seconds of grounder training per artifact cell", min=0.0)
-    parallel_speedup: float = option(1.4, "wall-time gain of workers=2 over workers=1 (measured 1.27-1.47x, "
-                                          "docs/paper_tables.md)", min=0.0, min_inclusive=False)
+    score_steps_per_s: float = option(100.0, "shaped-return replay steps per second (recipes/shaped_return.py): "
+                                             "measured 2.9 s per small-budget cell", min=0.0, min_inclusive=False)
+    cell_start_s: float = option(1.0, "seconds per cell for its config, env construction and result (a Ray worker "
+                                      "runs up to 16 cells, so imports are paid once per worker)", min=0.0)
+    grounder_s: float = option(15.0, "seconds of grounder training per artifact cell", min=0.0)
+    parallel_speedup: float = option(1.7, "the cells' summed wall time over the plan's wall time with workers=2 "
+                                          "(measured 1.69 on the small budget, docs/paper_tables.md)", min=0.0,
+                                     min_inclusive=False)
 
     def check(self) -> None:
         from gapl.envs import SCENARIOS

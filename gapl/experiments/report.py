@@ -144,7 +144,9 @@ def write_report(cfg, cells, tables, selected, run_info, out: Path) -> dict[str,
         md += ["## Compared with the paper's Table 1", "",
                "The paper reports GAPL collision rates of 2.18 / 2.72 / 4.74 / 5.18 % (highway / merge / "
                "roundabout / intersection), the lowest of all methods, with p < 0.05 against its best baseline "
-               "(LLMCWM). Generated from this run:", "", table, "",
+               "(LLMCWM). Generated from this run; GAPL's success and the best baseline's (highest success, "
+               "then lowest CR) stand beside the CR, because a car that stops before the junction does not "
+               "crash either:", "", table, "",
                WHY_TEMPLATE.format(backend=backend, frames=b["frames"], seeds=len(b["seeds"]),
                                    episodes=b["eval_episodes"]), ""]
     out.mkdir(parents=True, exist_ok=True)

@@ -297,13 +297,25 @@ def paper_comparison(table1: dict[str, Any]) -> tuple[str, dict[str, Any]]:
         sig = "n/a" if p is None else ("agree" if (p < 0.05 and gapl_lowest) else "disagree")
         ours = "n/a" if gapl["mean"] is None else f"{100 * gapl['mean']:.2f}"
         ci_txt = "n/a" if ci is None else f"[{ci[0]:.2f}, {ci[1]:.2f}]"
+        success = _percent(d["methods"]["gapl"].get("success"))
+        best = d.get("best_baseline")
+        best_txt = "—" if best is None else (f"{best}: {_percent(d['methods'][best].get('success'))} / "
+                                             f"{_percent(d['methods'][best]['cr'])}")
         rows.append([scenario, ours, ci_txt, f"{paper_cr:.2f}" if paper_cr is not None else "—", level,
-                     "yes" if gapl_lowest else "no", "agree" if gapl_lowest else "disagree", sig])
+                     "yes" if gapl_lowest else "no", "agree" if gapl_lowest else "disagree", sig, success, best_txt])
         data[scenario] = {"gapl_cr_percent": ours, "ci95": ci, "paper_cr_percent": paper_cr, "level": level,
                           "gapl_lowest_cr": gapl_lowest, "ranking": "agree" if gapl_lowest else "disagree",
-                          "significance": sig}
+                          "significance": sig, "gapl_success_percent": success, "best_baseline": best}
     table = markdown_table(["Scenario", "GAPL CR [%] (ours)", "95 % CI (t, over seeds)", "paper GAPL CR [%]",
                             "level: paper inside our CI", "GAPL lowest CR here", "ranking (paper: lowest)",
-                            "p < 0.05 vs best baseline (paper: yes)"], rows)
+                            "p < 0.05 vs best baseline (paper: yes)", "GAPL success [%] (ours)",
+                            "best baseline: success / CR [%]"], rows)
     return table, data
+
+
+def _percent(stat: dict[str, Any] | None) -> str:
+    """A rate's mean over seeds in percent with two decimals; ``n/a`` without one."""
+    if not stat or stat.get("mean") is None:
+        return "n/a"
+    return f"{100 * stat['mean']:.2f}"
 

@@ -52,11 +52,11 @@ def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
     t2 = next(e for e in tables["table2"] if e["scenario"] == "highway" and e["preset"] == "gapl")
     f3 = next(e for e in tables["fig3"] if e["scenario"] == "highway" and e["length"] == 10)
     af = next(e for e in tables["appf"] if e["scenario"] == "highway" and e["config"] == "blue")
-    assert t1["trains"] == t2["trains"] and len(t1["trains"]) == 2
-    assert f3["trains"] == af["trains"] == t1["trains"][:1]  # sensitivity studies: seed 0 only in this budget
+    assert t1["trains"] == t2["trains"] and len(t1["trains"]) == 3
+    assert f3["trains"] == af["trains"] == t1["trains"][:2]  # sensitivity studies: seeds 0 and 1 in this budget
     t3 = {e["size"]: e for e in tables["table3"]}
     inter = next(e for e in tables["table1"] if e["scenario"] == "intersection" and e["method"] == "gapl")
-    assert t3[2400]["evals"] == inter["evals"][:1]
+    assert t3[2400]["evals"] == inter["evals"][:2]
     assert cells[t3[0]["trains"][0]].meta["preset"] == "wo_sim"  # size 0: no grounder
     # the warm-ups of Table 3 form a chain: each starts from the next smaller one's episodes
     arts = sorted((c for c in cells.values() if c.kind == "artifact" and c.meta["scenario"] == "intersection"
@@ -68,7 +68,7 @@ def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
     for c in cells.values():
         if c.kind == "train":
             assert any(cells[d].kind == "artifact" for d in c.deps)
-            assert c.config["ppo"]["total_frames"] == 2048 and c.config["resume"] is True
+            assert c.config["ppo"]["total_frames"] == 4096 and c.config["resume"] is True
         if c.kind == "eval" and c.meta["train"]:
             assert c.deps == (c.meta["train"],) and c.config["checkpoint"].endswith("checkpoint.pt")
     keys = plan.needed(cells, tables, list(plan.TABLES))
@@ -77,7 +77,7 @@ def test_small_plan_shares_cells_chains_warmups_and_fits_two_hours(tmp_path):
     # Table 1's shaped return: seed s of every method scored by the GAPL run of the same scenario and seed s
     for e in tables["table1"]:
         gapl = next(g for g in tables["table1"] if g["scenario"] == e["scenario"] and g["method"] == "gapl")
-        assert len(e["scores"]) == len(e["evals"]) == 2
+        assert len(e["scores"]) == len(e["evals"]) == 3
         for ev, sc, run in zip(e["evals"], e["scores"], gapl["trains"]):
             assert cells[sc].kind == "score" and cells[sc].deps == (ev, run)
             assert cells[sc].config["checkpoint"] == str(cells[run].dir / "checkpoint.pt")
@@ -403,6 +403,8 @@ def test_report_on_fake_results_known_means_stds_and_p_values(tmp_path):
     comp = results["paper_comparison"]["merge"]
     assert comp["paper_cr_percent"] == 2.72 and comp["level"] == "agree" and comp["ranking"] == "agree"
     assert comp["significance"] == ("agree" if t1["welch"]["cr"]["p"] < 0.05 else "disagree")
+    assert comp["best_baseline"] == "world_model" and comp["gapl_success_percent"] == \
+        f"{100 * t1['methods']['gapl']['success']['mean']:.2f}"
     assert "*Why:*" in md and "docs/paper_tables.md" in md and "gapl-rules/v1" in md
     for name in ("training_curves_merge.png", "fig3_rollout_length.png", "appf_training_curves.png",
                  "case_study.png"):
