@@ -25,6 +25,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+import torch
+
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "tests" / "data" / "golden_run.json"
 
@@ -44,10 +46,28 @@ def _digest(tensors: dict) -> dict[str, str]:
             for k, v in sorted(tensors.items())}
 
 
+def _without_key_bias(name: str, value):
+    """An attention layer's ``in_proj_bias`` without its middle third, the key bias. Softmax does not change
+    when the same number is added to every score of a query, so the key bias gets no gradient in exact
+    arithmetic: its gradient is rounding noise (about 1e-12 against 1e-5 for the query and value biases),
+    which Adam scales up to steps of the learning rate's size. Those entries then differ from one CPU to
+    another by far more than the tolerance (seen: 1e-4 in a sum of 1e-3), while every trained value stays
+    within it."""
+    if name.endswith("in_proj_bias"):
+        third = value.shape[0] // 3
+        return torch.cat([value[:third], value[2 * third:]])
+    return value
+
+
 def _summary(tensors: dict) -> dict[str, list[float]]:
-    """``{name: [sum, sum of |x|]}`` in float64: robust to last-bit differences, moved by any real change."""
-    return {k: [float(v.detach().double().sum()), float(v.detach().double().abs().sum())]
-            for k, v in sorted(tensors.items()) if v.is_floating_point()}
+    """``{name: [sum, sum of |x|]}`` in float64: robust to last-bit differences, moved by any real change
+    (attention key biases left out: :func:`_without_key_bias`)."""
+    out = {}
+    for k, v in sorted(tensors.items()):
+        if v.is_floating_point():
+            v = _without_key_bias(k, v.detach().double())
+            out[k] = [float(v.sum()), float(v.abs().sum())]
+    return out
 
 
 def fingerprints(tmp: Path) -> dict:
