@@ -295,7 +295,7 @@ def paper_comparison(table1: dict[str, Any]) -> tuple[str, dict[str, Any]]:
         gapl_lowest = crs.get("gapl") is not None and crs["gapl"] <= lowest
         p = d["welch"]["cr"]["p"]
         sig = "n/a" if p is None else ("agree" if (p < 0.05 and gapl_lowest) else "disagree")
-        ours = "n/a" if gapl["mean"] is None else f"{100 * gapl['mean']:.2f}"
+        ours = _percent(gapl)
         ci_txt = "n/a" if ci is None else f"[{ci[0]:.2f}, {ci[1]:.2f}]"
         success = _percent(d["methods"]["gapl"].get("success"))
         best = d.get("best_baseline")
