@@ -30,7 +30,13 @@ from typing import Any
 
 from gapl.config import ConfigError, check_config, from_mapping, interpolate, option, to_mapping
 from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM, PRESETS, CollectorConfig, Preset
-from gapl.decision.utility import DISTILLER_ALPHA, ENV_REWARD_NORMS, SHAPED_REWARD_WEIGHTS, UTILITY_BASELINES
+from gapl.decision.utility import (
+    ADVICE_CREDITS,
+    DISTILLER_ALPHA,
+    ENV_REWARD_NORMS,
+    SHAPED_REWARD_WEIGHTS,
+    UTILITY_BASELINES,
+)
 from gapl.effects.rollouts import CONTINUATIONS
 from gapl.effects.warmup import WarmupConfig
 from gapl.grounder.train import TrainConfig
@@ -107,6 +113,10 @@ class DecisionConfig:
     utility_baseline: str = option("actions", "actions: psi(o[a]) - mean_b psi(o[b]); best: psi(o[a]) - max_b psi(o[b]) "
                                    "(<= 0); none: psi(o[a]) as written",
                                    choices=UTILITY_BASELINES)
+    advice_credit: str = option("return", "return: the shaped reward is PPO's reward, the advice enters the "
+                                "discounted return (the paper) | step: GAE on the shaped reward without the advice's "
+                                "share, which is added to its own step's advantage only (docs/decision.md)",
+                                choices=ADVICE_CREDITS)
     env_reward_norm: str = option("running", "Nor(r_env) in u_llm / u_gro: running (standardised, statistics of the "
                                   "training steps) | none (the raw r_env)", choices=ENV_REWARD_NORMS)
     w_llm: float = option(SHAPED_REWARD_WEIGHTS[0], "shaped reward weight of u_llm (Appendix F, best)", min=0.0, max=1.0)
@@ -209,9 +219,11 @@ class TrainRunConfig:
     @classmethod
     def from_stored(cls, raw: Mapping[str, Any]) -> TrainRunConfig:
         """The config stored in a run's checkpoint, read as written (unknown keys ignored, values not
-        checked); a config without ``decision.env_reward_norm`` gets :data:`LEGACY_ENV_REWARD_NORM`."""
+        checked); a config without ``decision.env_reward_norm`` gets :data:`LEGACY_ENV_REWARD_NORM`, one without
+        ``decision.advice_credit`` ``return`` (the only credit before the option)."""
         decision = dict(raw.get("decision") or {})
         decision.setdefault("env_reward_norm", LEGACY_ENV_REWARD_NORM)
+        decision.setdefault("advice_credit", ADVICE_CREDITS[0])
         return from_mapping(cls, {**raw, "decision": decision}, strict=False).resolved()
 
     def to_dict(self) -> dict[str, Any]:

@@ -286,8 +286,8 @@ class RewardStages:
     by step in time order, all envs of a step together, exactly as the two transforms would have
     run inside the env: the same ``Nor(r_env)`` updates in the same order, the distiller's current
     weights (it changes only in the update, between batches). Writes ``("next", "reward")`` (the
-    shaped reward), ``("next", "gapl", "env_reward")``, ``u_llm``, ``u_gro`` and ``episode_reward``
-    (root and next; the running sum of the shaped reward, restarted where ``step_count`` is 0,
+    shaped reward), ``("next", "gapl", "env_reward")``, ``u_llm``, ``u_gro``, ``u_env``, ``advice_reward`` and
+    ``episode_reward`` (root and next; the running sum of the shaped reward, restarted where ``step_count`` is 0,
     carried across batches), i.e. the keys the ``single`` collection's batches have.
     """
 
@@ -307,7 +307,7 @@ class RewardStages:
         import torch
         from tensordict import TensorDict
 
-        from gapl.transforms import ENV_REWARD_KEY, U_GRO_KEY, U_LLM_KEY
+        from gapl.transforms import ADVICE_REWARD_KEY, ENV_REWARD_KEY, U_ENV_KEY, U_GRO_KEY, U_LLM_KEY
 
         n, steps = batch.shape
         root_keys = [k for k in ("action", *self.distill.in_keys[:2], ("gapl", "llm_valid"))
@@ -329,7 +329,7 @@ class RewardStages:
             self._episode = prev + out["reward"][:, t]
             before.append(prev)
             after.append(self._episode)
-        for key in ("reward", ENV_REWARD_KEY, U_LLM_KEY, U_GRO_KEY):
+        for key in ("reward", ENV_REWARD_KEY, U_LLM_KEY, U_GRO_KEY, U_ENV_KEY, ADVICE_REWARD_KEY):
             batch.set(("next", *((key,) if isinstance(key, str) else key)), out.get(key))
         batch.set("episode_reward", torch.stack(before, dim=1))
         batch.set(("next", "episode_reward"), torch.stack(after, dim=1))

@@ -128,7 +128,9 @@ def load_resume_state(cfg: TrainRunConfig, out: Path) -> dict | None:
         raise ConfigError(f"{state_path} is not a complete recipes/gapl_ppo.py checkpoint (missing {missing}): "
                           f"{RESUME_FIX}")
     state = stored.state
-    diffs = config_differences(stored.raw_config, cfg.to_dict())
+    raw = dict(stored.raw_config)
+    raw["decision"] = {"advice_credit": "return", **(raw.get("decision") or {})}  # the credit before the option
+    diffs = config_differences(raw, cfg.to_dict())
     if diffs:
         raise ConfigError(f"resume=true: {state_path} was written with another config (checkpoint -> now: "
                           f"{'; '.join(diffs)}); resume with the checkpoint's values, choose another out=, or run "
@@ -248,9 +250,8 @@ def train(cfg: TrainRunConfig, grounder_ckpt: Path | None, stats, out: Path, *, 
                     batch_idx += 1
                     frames_done += batch.numel()
 
-                    # Compute GAE, then the PPO (+ distiller) epochs over shuffled minibatches
-                    with torch.no_grad():
-                        gae(batch)
+                    # Compute GAE (decision.advice_credit), then the PPO (+ distiller) epochs over shuffled minibatches
+                    advantages(batch, gae, cfg.decision.advice_credit if preset.shapes_reward else "return")
                     flat = batch.reshape(-1)
                     losses_ppo, losses_dis, entropies = [], [], []
                     for _ in range(p.epochs):
@@ -301,6 +302,33 @@ def train(cfg: TrainRunConfig, grounder_ckpt: Path | None, stats, out: Path, *, 
     if evaluator:
         evaluator.close()
     return actor, distiller, reward_norm, history, counters
+
+
+def advantages(batch, gae, credit: str = "return") -> None:
+    """Write ``advantage`` and ``value_target`` into ``batch`` (in place, no grad).
+
+    ``credit="return"``: GAE on ``("next", "reward")``, the shaped reward (the paper). ``credit="step"``: GAE on the
+    shaped reward minus the advice's share (``("next", "gapl", "advice_reward")``, so the critic learns the value
+    of the env-reward part only), then each step's advice share is added to that step's advantage: the advice
+    rates the action taken in its state and is not discounted into the return of the steps before it.
+    ``("next", "reward")`` is left as collected."""
+    import torch
+
+    from gapl.transforms import ADVICE_REWARD_KEY
+
+    with torch.no_grad():
+        if credit == "return":
+            gae(batch)
+            return
+        if credit != "step":
+            raise ValueError(f"credit={credit!r}; allowed: ('return', 'step')")
+        reward, advice = batch["next", "reward"], batch["next", *ADVICE_REWARD_KEY]
+        batch["next", "reward"] = reward - advice
+        try:
+            gae(batch)
+        finally:
+            batch["next", "reward"] = reward
+        batch["advantage"] = batch["advantage"] + advice
 
 
 def update(minibatch, loss_mod, distiller, optim, p, *, train_distiller: bool) -> tuple[float, float | None, float]:

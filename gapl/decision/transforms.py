@@ -14,8 +14,12 @@ tensordict) and the env reward of the step (the output), and write:
   ``D(o^LLM[a]) - mean_b D(o^LLM[b])`` and ``psi(o^GRO[a]) - mean_b psi(o^GRO[b])``;
   ``baseline="best"`` takes it relative to the best action's (``- max_b``, at most 0);
   ``baseline="none"`` is the paper's formula read literally.
-* ``ShapedRewardTransform``: ``reward = w_env r_env + w_llm u_llm + w_gro u_gro`` and the raw env
-  reward under ``("gapl", "env_reward")``.
+  It also writes ``("gapl", "u_env")``, the env-reward share ``(1 - alpha) Nor(r_env)`` inside both
+  utilities.
+* ``ShapedRewardTransform``: ``reward = w_env r_env + w_llm u_llm + w_gro u_gro``, the raw env
+  reward under ``("gapl", "env_reward")`` and, where ``u_env`` is there, the advice's share of the shaped
+  reward under ``("gapl", "advice_reward")``: ``w_llm (u_llm - u_env) + w_gro (u_gro - u_env)``, what the
+  main job's ``decision.advice_credit=step`` credits to its own step only (``docs/decision.md``).
 """
 
 from __future__ import annotations
@@ -31,7 +35,9 @@ from gapl.llm.transform import LLM_EFFECTS_KEY, LLM_VALID_KEY
 
 U_LLM_KEY = ("gapl", "u_llm")
 U_GRO_KEY = ("gapl", "u_gro")
+U_ENV_KEY = ("gapl", "u_env")
 ENV_REWARD_KEY = ("gapl", "env_reward")
+ADVICE_REWARD_KEY = ("gapl", "advice_reward")
 
 
 def _add_reward_keys(spec: Composite, keys, shape) -> Composite:
@@ -70,7 +76,8 @@ class DistillerTransform(Transform):
         from gapl.config import check_choice, check_float
         from gapl.decision.utility import UTILITY_BASELINES, UTILITY_WEIGHTS, RunningNorm
 
-        super().__init__(in_keys=[LLM_EFFECTS_KEY, GRO_EFFECTS_KEY, "action", "reward"], out_keys=[U_LLM_KEY, U_GRO_KEY])
+        super().__init__(in_keys=[LLM_EFFECTS_KEY, GRO_EFFECTS_KEY, "action", "reward"],
+                         out_keys=[U_LLM_KEY, U_GRO_KEY, U_ENV_KEY])
         self.alpha = check_float("alpha", alpha, min_value=0.0, max_value=1.0)
         # distill: the paper; llm_only ("w/o SIM"): no grounder, u_llm = alpha psi(o^LLM) + ...;
         # gro_only ("w/o LLM"): no LLM, u_llm = u_gro
@@ -116,6 +123,7 @@ class DistillerTransform(Transform):
             u_llm = u_gro = torch.where(valid, u_llm, (1 - self.alpha) * nr)
         next_tensordict.set(U_LLM_KEY, u_llm.unsqueeze(-1).to(torch.float32))
         next_tensordict.set(U_GRO_KEY, u_gro.unsqueeze(-1).to(torch.float32))
+        next_tensordict.set(U_ENV_KEY, ((1 - self.alpha) * nr).unsqueeze(-1).to(torch.float32))
         return next_tensordict
 
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
@@ -125,7 +133,25 @@ class DistillerTransform(Transform):
 class ShapedRewardTransform(Transform):
     """``reward = w_env r_env + w_llm u_llm + w_gro u_gro`` (paper Eq. shaped reward; default weights:
     Appendix F's best, :data:`gapl.decision.utility.SHAPED_REWARD_WEIGHTS`); the raw reward is kept under
-    ``("gapl", "env_reward")``."""
+    ``("gapl", "env_reward")``; where the step has ``("gapl", "u_env")`` (``DistillerTransform``), the advice's
+    share ``w_llm (u_llm - u_env) + w_gro (u_gro - u_env)`` under ``("gapl", "advice_reward")``.
+
+    Args:
+        w_llm: weight of ``u_llm``.
+        w_gro: weight of ``u_gro``.
+        w_env: weight of the env reward; the three sum to 1 (the paper's constraint).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from gapl.decision.transforms import ShapedRewardTransform
+        >>> t = ShapedRewardTransform(w_llm=0.3, w_gro=0.6, w_env=0.1)
+        >>> nxt = TensorDict({"reward": torch.ones(1), ("gapl", "u_llm"): torch.full((1,), 2.0),
+        ...                   ("gapl", "u_gro"): torch.full((1,), 3.0), ("gapl", "u_env"): torch.full((1,), 0.5)}, [])
+        >>> out = t._step(TensorDict({}, []), nxt)
+        >>> round(float(out["reward"]), 4), round(float(out["gapl", "advice_reward"]), 4)
+        (2.5, 2.1)
+    """
 
     def __init__(self, w_llm: float = SHAPED_REWARD_WEIGHTS[0], w_gro: float = SHAPED_REWARD_WEIGHTS[1],
                  w_env: float = SHAPED_REWARD_WEIGHTS[2]):
@@ -148,7 +174,16 @@ class ShapedRewardTransform(Transform):
         if self.w_gro:
             shaped = shaped + self.w_gro * next_tensordict.get(U_GRO_KEY)
         next_tensordict.set("reward", shaped.to(r.dtype))
+        u_env = next_tensordict.get(U_ENV_KEY, None)
+        if u_env is not None:
+            advice = torch.zeros_like(u_env)
+            if self.w_llm:
+                advice = advice + self.w_llm * (next_tensordict.get(U_LLM_KEY) - u_env)
+            if self.w_gro:
+                advice = advice + self.w_gro * (next_tensordict.get(U_GRO_KEY) - u_env)
+            next_tensordict.set(ADVICE_REWARD_KEY, advice.to(r.dtype))
         return next_tensordict
 
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
-        return _add_reward_keys(reward_spec, [ENV_REWARD_KEY], reward_spec["reward"].shape)
+        keys = [ENV_REWARD_KEY, ADVICE_REWARD_KEY] if U_ENV_KEY in reward_spec.keys(True) else [ENV_REWARD_KEY]
+        return _add_reward_keys(reward_spec, keys, reward_spec["reward"].shape)

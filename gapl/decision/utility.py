@@ -38,6 +38,12 @@ UTILITY_WEIGHTS = (20.0, 0.3, 0.2)
 UTILITY_BASELINES = ("actions", "best", "none")
 """How the executed action's utility is referenced (module docstring): ``actions``, ``best`` or ``none``."""
 
+ADVICE_CREDITS = ("return", "step")
+"""How PPO credits the advice's share of the shaped reward (``decision.advice_credit``, docs/decision.md): ``return``
+(the paper: the shaped reward is the reward, so GAE spreads the advice over the discounted return of the steps
+before it) or ``step`` (GAE on the shaped reward without the advice's share; each step's advice share is then
+added to that step's advantage only)."""
+
 ENV_REWARD_NORMS = ("running", "none")
 """``Nor(r_env)`` in the utilities: ``running`` (:class:`RunningNorm`'s statistics) or ``none`` (the raw reward)."""
 

@@ -953,7 +953,8 @@ def check_existing(cells: dict[str, Cell], keys: list[str]) -> None:
 
 ARTIFACT_FIELDS = ("scenario", "env", "warmup", "grounder")
 """The recipe config fields an artifact cell (warm-up + grounder stages) depends on."""
-LEGACY_VALUES = {"decision.env_reward_norm": LEGACY_ENV_REWARD_NORM, "env_shift": False,
+LEGACY_VALUES = {"decision.env_reward_norm": LEGACY_ENV_REWARD_NORM, "decision.advice_credit": "return",
+                 "env_shift": False,
                  **{f"llm.{k}": v for k, v in dataclasses.asdict(LLMConfig()).items()}}
 """Options added to the recipes since cells were first made: a cell config without the key ran as
 this value (``llm.*``: :class:`gapl.llm.evaluator.LLMConfig`'s defaults, which the jobs fill in for

@@ -11,6 +11,7 @@ from gapl.grounder.model import GrounderConfig, build_grounder
 from gapl.grounder.train import save_grounder
 from gapl.llm.evaluator import LLMConfig
 from gapl.transforms import (
+    ADVICE_REWARD_KEY,
     ENV_REWARD_KEY,
     GRO_EFFECTS_KEY,
     LLM_EFFECTS_KEY,
@@ -141,6 +142,49 @@ def test_full_stack_specs_and_shaped_reward_formula(stack):
     torch.testing.assert_close(td["next", "reward"].squeeze(-1), 0.1 * r_env + 0.3 * u_llm + 0.6 * u_gro,
                                rtol=1e-4, atol=1e-5)
     assert torch.isfinite(td["next", "reward"]).all()
+    # the advice's share: the shaped reward without its env-reward terms
+    advice = 0.9 * (0.3 * d_llm[rows, a] + 0.6 * psi_gro[rows, a])
+    torch.testing.assert_close(td["next", *ADVICE_REWARD_KEY].squeeze(-1), advice, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(td["next", "reward"].squeeze(-1) - advice, 0.1 * r_env + 0.9 * 0.1 * nr,
+                               rtol=1e-4, atol=1e-5)
+
+
+def test_advice_credit_step_adds_the_advice_to_its_own_step_only():
+    """decision.advice_credit=step: GAE runs on the reward without the advice, then each step's advantage gets its
+    own step's advice; the collected reward is left as it was (known answer with a zero critic, gamma 0.5)."""
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule
+    from torchrl.objectives.value import GAE
+
+    from gapl.decision.train import advantages
+
+    class Zero(torch.nn.Module):
+        def forward(self, obs):
+            return torch.zeros(*obs.shape[:-1], 1)
+
+    critic = TensorDictModule(Zero(), in_keys=["observation"], out_keys=["state_value"])
+    gae = GAE(gamma=0.5, lmbda=1.0, value_network=critic, average_gae=False, deactivate_vmap=True)
+    reward = torch.tensor([1.0, 2.0, 4.0]).reshape(1, 3, 1)
+    advice = torch.tensor([0.5, -1.0, 2.0]).reshape(1, 3, 1)
+
+    def batch():
+        false = torch.zeros(1, 3, 1, dtype=torch.bool)
+        return TensorDict({"observation": torch.zeros(1, 3, 2), "next": {
+            "observation": torch.zeros(1, 3, 2), "reward": reward.clone(), ("gapl", "advice_reward"): advice.clone(),
+            "done": false, "terminated": false}}, [1, 3])
+
+    ret, step = batch(), batch()
+    advantages(ret, gae, "return")
+    advantages(step, gae, "step")
+    # return: discounted sums of the shaped reward (advice included)
+    torch.testing.assert_close(ret["advantage"].flatten(), torch.tensor([1 + 0.5 * 2 + 0.25 * 4, 2 + 0.5 * 4, 4.0]))
+    # step: the same sums of reward - advice = [0.5, 3, 2], plus each step's own advice
+    expected = torch.tensor([0.5 + 0.5 * 3 + 0.25 * 2, 3 + 0.5 * 2, 2.0]) + advice.flatten()
+    torch.testing.assert_close(step["advantage"].flatten(), expected)
+    torch.testing.assert_close(step["value_target"].flatten(), torch.tensor([0.5 + 1.5 + 0.5, 4.0, 2.0]))
+    torch.testing.assert_close(step["next", "reward"], reward)
+    with pytest.raises(ValueError, match="credit='later'"):
+        advantages(batch(), gae, "later")
 
 
 def test_reward_norm_is_updated_in_a_transformed_env_unless_frozen(stack):
