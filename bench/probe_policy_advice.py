@@ -16,7 +16,8 @@ reward uses them), and prints, over the states the policy visits:
 * how often the policy's argmax is the grounder's, and the mean within-state Spearman correlation of the policy's
   probabilities with psi;
 * with ``--truth-rollouts K``, the same for the simulator's own psi on those states (K perturbed rollouts per
-  action, ``gapl.effects.rollouts.simulate_effects``), so the grounder's advice can be told from the utility's.
+  action, ``gapl.effects.rollouts.simulate_effects``; ``--continuation`` as the grounder's warm-up), so the
+  grounder's advice can be told from the utility's.
 
 Results: ``docs/advice.md``, section "What the advice says on the states a policy visits".
 """
@@ -36,10 +37,11 @@ import numpy as np  # noqa: E402
 from gapl.actions import ACTION_NAMES  # noqa: E402
 
 
-def probe(checkpoint: str, grounder: str, scenario: str, seed: int, episodes: int, truth_rollouts: int = 0) -> dict:
+def probe(checkpoint: str, grounder: str, scenario: str, seed: int, episodes: int, truth_rollouts: int = 0,
+          continuation: str = "repeat") -> dict:
     """The per-state policy probabilities and grounder psi of ``episodes`` deterministic episodes of ``checkpoint``,
     and with ``truth_rollouts`` K > 0 the simulator's psi (the mean effects of K perturbed rollouts per action,
-    L = 10, the paper's repeat reading) with the grounder's psi statistics."""
+    L = 10, ``continuation`` after the first step) with the grounder's psi statistics."""
     import torch
     from tensordict import TensorDict
 
@@ -58,7 +60,7 @@ def probe(checkpoint: str, grounder: str, scenario: str, seed: int, episodes: in
     if truth_rollouts:
         from gapl.effects.rollouts import RolloutConfig, simulate_effects
 
-        rollout = RolloutConfig(horizon=10, num_rollouts=truth_rollouts)
+        rollout = RolloutConfig(horizon=10, num_rollouts=truth_rollouts, continuation=continuation)
     for episode in range(episodes):
         env_seed, _ = episode_seeds(seed, episode)
         obs, _ = env.reset(seed=int(env_seed))
@@ -112,6 +114,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--truth-rollouts", type=int, default=0, help="K > 0: also the simulator's psi of K rollouts "
                     "per action at every visited state (slow: 5 K L simulated steps per state)")
+    ap.add_argument("--continuation", default="repeat", help="the truth rollouts' reading after the first step "
+                    "(gapl.effects.rollouts.CONTINUATIONS; the grounder's warm-up reading)")
     args = ap.parse_args()
     names = ["LEFT", "IDLE", "RIGHT", "FASTER", "SLOWER"]
     assert len(names) == len(ACTION_NAMES)
@@ -123,7 +127,8 @@ def main() -> None:
         label, _, path = item.partition("=")
         if not path:
             raise SystemExit(f"error: --checkpoint {item!r} must be label=path")
-        out = probe(path, args.grounder, args.scenario, args.seed, args.episodes, args.truth_rollouts)
+        out = probe(path, args.grounder, args.scenario, args.seed, args.episodes, args.truth_rollouts,
+                    args.continuation)
         st = summary(out["probs"], out["psi"])
         print(f"== {label} ({path}): {args.episodes} episodes of seed {args.seed}, {st['states']} states, env return "
               f"{np.mean(out['returns']):.2f}")
@@ -140,7 +145,7 @@ def main() -> None:
         if out["truth"] is not None:
             t = out["truth"]
             tt = summary(out["probs"], t)
-            print(f"  simulator (K = {args.truth_rollouts}) on the same states:")
+            print(f"  simulator (K = {args.truth_rollouts}, {args.continuation}) on the same states:")
             print(f"    argmax share          {row(tt['grounder_argmax'])}")
             print(f"    psi(a) - mean_b psi(b) {row(tt['advantage'])}")
             print(f"    regret of always a    {row(tt['regret_constant'])}; of the policy's argmax "

@@ -185,6 +185,7 @@ def test_second_run_on_the_same_out_is_refused_naming_the_holder(stages, tmp_pat
     (["ppo.d_model=32"], ["ppo.d_model: 16 -> 32"]),
     (["ppo.lr=0.001", "decision.alpha=0.5", "env.vehicles_count=6"],
      ["decision.alpha: 0.9 -> 0.5", "env.vehicles_count: 5 -> 6", "ppo.lr: 0.0003 -> 0.001"]),
+    (["decision.advice_credit=step"], ["decision.advice_credit: 'return' -> 'step'"]),
 ])
 def test_resume_refuses_a_checkpoint_of_another_config(recipe, run_copy, stages, tmp_path, change, shown):
     before = (run_copy / "checkpoint.pt").read_bytes()
@@ -197,6 +198,19 @@ def test_resume_refuses_a_checkpoint_of_another_config(recipe, run_copy, stages,
     assert str(err.value).count(" -> ") == 1 + len(shown)  # "checkpoint -> now", then only the differing keys
     assert not (tmp_path / "wu-new").exists()  # refused before any work
     assert (run_copy / "checkpoint.pt").read_bytes() == before
+
+
+def test_resume_of_a_checkpoint_written_before_advice_credit_reads_it_as_return(recipe, run_copy, stages):
+    """A checkpoint whose config has no decision.advice_credit (runs before the option) trained with the paper's
+    credit: resuming it with the default continues, with step it is refused."""
+    path = run_copy / "checkpoint.pt"
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    del state["config"]["decision"]["advice_credit"]
+    torch.save(state, path)
+    with pytest.raises(ConfigError, match="decision.advice_credit: 'return' -> 'step'"):
+        recipe.run(compose(run_copy, stages, "ppo.total_frames=32", "resume=true", "decision.advice_credit=step"))
+    recipe.run(compose(run_copy, stages, "ppo.total_frames=32", "checkpoint_every=1", "resume=true"))
+    assert json.loads((run_copy / "summary.json").read_text())["frames"] == 32
 
 
 def test_resume_of_another_model_size_exits_2_and_a_larger_budget_continues(run_copy, stages):

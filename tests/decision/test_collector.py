@@ -54,7 +54,7 @@ def test_reward_stages_in_main_process_equal_the_in_env_stack(tmp_path):
     from gapl.decision.pipeline import RewardStages, make_gapl_env_from_config
     from gapl.decision.utility import Distiller, RunningNorm
     from gapl.grounder.train import load_grounder
-    from gapl.transforms import ENV_REWARD_KEY, U_GRO_KEY, U_LLM_KEY
+    from gapl.transforms import ADVICE_REWARD_KEY, ENV_REWARD_KEY, U_ENV_KEY, U_GRO_KEY, U_LLM_KEY
 
     ckpt = _grounder(tmp_path)
     g, _ = load_grounder(ckpt)
@@ -77,7 +77,8 @@ def test_reward_stages_in_main_process_equal_the_in_env_stack(tmp_path):
         batches.append(td)
     full, split = batches
     assert bool(full["next", "done"].any())  # an episode ended inside the rollout
-    for key in ("reward", ENV_REWARD_KEY, U_LLM_KEY, U_GRO_KEY, "episode_reward", ("gapl", "episode_env_reward")):
+    for key in ("reward", ENV_REWARD_KEY, U_LLM_KEY, U_GRO_KEY, U_ENV_KEY, ADVICE_REWARD_KEY, "episode_reward",
+                ("gapl", "episode_env_reward")):
         key = ("next", *((key,) if isinstance(key, str) else key))
         assert torch.equal(full[key], split[key]), key
     assert torch.equal(full["episode_reward"], split["episode_reward"])
@@ -173,10 +174,12 @@ def _tiny(tmp_path, *extra):
 
 
 def test_multi_sync_run_counts_frames_and_llm_states_and_writes_a_loadable_checkpoint(tmp_path):
+    """Also the advice credited to its own step (decision.advice_credit=step): the advice key comes with the
+    multi_sync batches."""
     from gapl.decision.policy import make_actor_critic
 
-    res = subprocess.run(_tiny(tmp_path, "ppo.total_frames=64", "checkpoint_every=1"), cwd=ROOT, capture_output=True,
-                         text=True, timeout=900)
+    res = subprocess.run(_tiny(tmp_path, "ppo.total_frames=64", "checkpoint_every=1", "decision.advice_credit=step"),
+                         cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     out = tmp_path / "run"
     summary = json.loads((out / "summary.json").read_text())
