@@ -113,6 +113,7 @@ def load_resume_state(cfg: TrainRunConfig, out: Path) -> dict | None:
     import logging
 
     from gapl.config import ConfigError
+    from gapl.decision.utility import ADVICE_CREDITS
     from gapl.runs import RESUME_FIX, RunCheckpoint, config_differences, read_history
 
     state_path = out / "checkpoint.pt"
@@ -129,7 +130,7 @@ def load_resume_state(cfg: TrainRunConfig, out: Path) -> dict | None:
                           f"{RESUME_FIX}")
     state = stored.state
     raw = dict(stored.raw_config)
-    raw["decision"] = {"advice_credit": "return", **(raw.get("decision") or {})}  # the credit before the option
+    raw["decision"] = {"advice_credit": ADVICE_CREDITS[0], **(raw.get("decision") or {})}  # credit before the option
     diffs = config_differences(raw, cfg.to_dict())
     if diffs:
         raise ConfigError(f"resume=true: {state_path} was written with another config (checkpoint -> now: "
@@ -314,14 +315,15 @@ def advantages(batch, gae, credit: str = "return") -> None:
     ``("next", "reward")`` is left as collected."""
     import torch
 
+    from gapl.decision.utility import ADVICE_CREDITS
     from gapl.transforms import ADVICE_REWARD_KEY
 
+    if credit not in ADVICE_CREDITS:
+        raise ValueError(f"credit={credit!r}; allowed: {ADVICE_CREDITS}")
     with torch.no_grad():
         if credit == "return":
             gae(batch)
             return
-        if credit != "step":
-            raise ValueError(f"credit={credit!r}; allowed: ('return', 'step')")
         reward, advice = batch["next", "reward"], batch["next", *ADVICE_REWARD_KEY]
         batch["next", "reward"] = reward - advice
         try:

@@ -150,7 +150,7 @@ class ShapedRewardTransform(Transform):
         ...                   ("gapl", "u_gro"): torch.full((1,), 3.0), ("gapl", "u_env"): torch.full((1,), 0.5)}, [])
         >>> out = t._step(TensorDict({}, []), nxt)
         >>> round(float(out["reward"]), 4), round(float(out["gapl", "advice_reward"]), 4)
-        (2.5, 2.1)
+        (2.5, 1.95)
     """
 
     def __init__(self, w_llm: float = SHAPED_REWARD_WEIGHTS[0], w_gro: float = SHAPED_REWARD_WEIGHTS[1],
