@@ -220,7 +220,7 @@ class TrainRunConfig:
     def from_stored(cls, raw: Mapping[str, Any]) -> TrainRunConfig:
         """The config stored in a run's checkpoint, read as written (unknown keys ignored, values not
         checked); a config without ``decision.env_reward_norm`` gets :data:`LEGACY_ENV_REWARD_NORM`, one without
-        ``decision.advice_credit`` ``return`` (the only credit before the option)."""
+        ``decision.advice_credit`` gets ``return`` (such runs trained with the paper's credit)."""
         decision = dict(raw.get("decision") or {})
         decision.setdefault("env_reward_norm", LEGACY_ENV_REWARD_NORM)
         decision.setdefault("advice_credit", ADVICE_CREDITS[0])

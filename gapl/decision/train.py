@@ -130,7 +130,8 @@ def load_resume_state(cfg: TrainRunConfig, out: Path) -> dict | None:
                           f"{RESUME_FIX}")
     state = stored.state
     raw = dict(stored.raw_config)
-    raw["decision"] = {"advice_credit": ADVICE_CREDITS[0], **(raw.get("decision") or {})}  # credit before the option
+    # a stored config without decision.advice_credit trained with the paper's credit
+    raw["decision"] = {"advice_credit": ADVICE_CREDITS[0], **(raw.get("decision") or {})}
     diffs = config_differences(raw, cfg.to_dict())
     if diffs:
         raise ConfigError(f"resume=true: {state_path} was written with another config (checkpoint -> now: "
