@@ -117,8 +117,7 @@ def main() -> None:
     ap.add_argument("--continuation", default="repeat", help="the truth rollouts' reading after the first step "
                     "(gapl.effects.rollouts.CONTINUATIONS; the grounder's warm-up reading)")
     args = ap.parse_args()
-    names = ["LEFT", "IDLE", "RIGHT", "FASTER", "SLOWER"]
-    assert len(names) == len(ACTION_NAMES)
+    names = [a.removeprefix("LANE_") for a in ACTION_NAMES]
 
     def row(values, digits=2):
         return " ".join(f"{n}={v:.{digits}f}" for n, v in zip(names, values))

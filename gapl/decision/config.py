@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from gapl.config import ConfigError, check_config, from_mapping, interpolate, option, to_mapping
-from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM, PRESETS, CollectorConfig, Preset
+from gapl.decision.pipeline import LEGACY_ADVICE_CREDIT, LEGACY_ENV_REWARD_NORM, PRESETS, CollectorConfig, Preset
 from gapl.decision.utility import (
     ADVICE_CREDITS,
     DISTILLER_ALPHA,
@@ -220,10 +220,10 @@ class TrainRunConfig:
     def from_stored(cls, raw: Mapping[str, Any]) -> TrainRunConfig:
         """The config stored in a run's checkpoint, read as written (unknown keys ignored, values not
         checked); a config without ``decision.env_reward_norm`` gets :data:`LEGACY_ENV_REWARD_NORM`, one without
-        ``decision.advice_credit`` gets ``return`` (such runs trained with the paper's credit)."""
+        ``decision.advice_credit`` gets :data:`LEGACY_ADVICE_CREDIT`."""
         decision = dict(raw.get("decision") or {})
         decision.setdefault("env_reward_norm", LEGACY_ENV_REWARD_NORM)
-        decision.setdefault("advice_credit", ADVICE_CREDITS[0])
+        decision.setdefault("advice_credit", LEGACY_ADVICE_CREDIT)
         return from_mapping(cls, {**raw, "decision": decision}, strict=False).resolved()
 
     def to_dict(self) -> dict[str, Any]:

@@ -195,6 +195,9 @@ LEGACY_ENV_REWARD_NORM = "none"
 """``decision.env_reward_norm`` of a stored run config without the key: its ``Nor(r_env)`` was the
 identity (never updated: the TransformedEnv eval-mode pitfall, :class:`gapl.decision.transforms.DistillerTransform`)."""
 
+LEGACY_ADVICE_CREDIT = "return"
+"""``decision.advice_credit`` of a stored run config without the key: the paper's credit (GAE on the shaped reward)."""
+
 
 def run_config(cfg):
     """A :class:`gapl.decision.config.TrainRunConfig` as is; a plain dict (a run's stored config, or a

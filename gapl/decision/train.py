@@ -113,7 +113,7 @@ def load_resume_state(cfg: TrainRunConfig, out: Path) -> dict | None:
     import logging
 
     from gapl.config import ConfigError
-    from gapl.decision.utility import ADVICE_CREDITS
+    from gapl.decision.pipeline import LEGACY_ADVICE_CREDIT
     from gapl.runs import RESUME_FIX, RunCheckpoint, config_differences, read_history
 
     state_path = out / "checkpoint.pt"
@@ -130,8 +130,7 @@ def load_resume_state(cfg: TrainRunConfig, out: Path) -> dict | None:
                           f"{RESUME_FIX}")
     state = stored.state
     raw = dict(stored.raw_config)
-    # a stored config without decision.advice_credit trained with the paper's credit
-    raw["decision"] = {"advice_credit": ADVICE_CREDITS[0], **(raw.get("decision") or {})}
+    raw["decision"] = {"advice_credit": LEGACY_ADVICE_CREDIT, **(raw.get("decision") or {})}
     diffs = config_differences(raw, cfg.to_dict())
     if diffs:
         raise ConfigError(f"resume=true: {state_path} was written with another config (checkpoint -> now: "

@@ -51,7 +51,7 @@ from gapl.config import (
     option,
     to_mapping,
 )
-from gapl.decision.pipeline import LEGACY_ENV_REWARD_NORM, PRESETS
+from gapl.decision.pipeline import LEGACY_ADVICE_CREDIT, LEGACY_ENV_REWARD_NORM, PRESETS
 from gapl.experiments.ray_cluster import ClusterConfig, cluster_estimate
 from gapl.llm.evaluator import LLMConfig
 
@@ -953,7 +953,7 @@ def check_existing(cells: dict[str, Cell], keys: list[str]) -> None:
 
 ARTIFACT_FIELDS = ("scenario", "env", "warmup", "grounder")
 """The recipe config fields an artifact cell (warm-up + grounder stages) depends on."""
-LEGACY_VALUES = {"decision.env_reward_norm": LEGACY_ENV_REWARD_NORM, "decision.advice_credit": "return",
+LEGACY_VALUES = {"decision.env_reward_norm": LEGACY_ENV_REWARD_NORM, "decision.advice_credit": LEGACY_ADVICE_CREDIT,
                  "env_shift": False,
                  **{f"llm.{k}": v for k, v in dataclasses.asdict(LLMConfig()).items()}}
 """Options added to the recipes since cells were first made: a cell config without the key ran as
