@@ -602,8 +602,22 @@ def scenario_table(curves: dict[str, dict[int, list[dict[str, Any]]]], baselines
             "final_success": mean_ci(finals),
             "final": {m: last[f"{m}_mean"] for m in SUMMARY_METRICS},
             "auc_success": mean_ci([auc(r) for r in per_seed.values()]),
+            "auc_minus_ppo": paired_auc_difference(per_seed, curves.get("ppo", {})) if variant != "ppo" else None,
             "frames_to_ppo_final": frames_to_reach(means[variant], ppo_final)}
     return rows, summary
+
+
+def paired_auc_difference(variant: dict[int, list[dict[str, Any]]], ppo: dict[int, list[dict[str, Any]]]
+                          ) -> dict[str, Any] | None:
+    """The variant's AUC of success minus plain PPO's, paired by seed (each seed's variants start from the
+    same policy weights): mean and 95 % t interval over the seeds both have, and on how many seeds the
+    variant's AUC is above / equal to / below plain PPO's. ``None`` when no seed has both."""
+    pairs = [(auc(variant[s]), auc(ppo[s])) for s in sorted(set(variant) & set(ppo))]
+    diffs = [a - b for a, b in pairs if a is not None and b is not None]
+    if not diffs:
+        return None
+    return {"seeds": len(diffs), "diff": mean_ci(diffs), "above": sum(d > 1e-12 for d in diffs),
+            "equal": sum(abs(d) <= 1e-12 for d in diffs), "below": sum(d < -1e-12 for d in diffs)}
 
 
 CSV_COLUMNS = ("kind", "name", "frames", "seeds", *(f"{m}_{s}" for m in SUMMARY_METRICS for s in ("mean", "lo", "hi")))
@@ -627,14 +641,19 @@ def markdown(scenario: str, summary: dict[str, Any], baselines: dict[str, dict[s
     ppo = summary["ppo_final_success"]
     lines = [f"## {scenario}", "",
              f"Area under the success curve (mean success over training, trapezoids over the evaluation points; "
-             f"mean and 95 % t interval over seeds) and the frames at which a variant's mean success curve first "
-             f"reaches plain PPO's final mean success ({_fmt(ppo)}).", ""]
+             f"mean and 95 % t interval over seeds), its difference to plain PPO's paired by seed (every variant "
+             f"of a seed starts from the same policy weights; mean and 95 % t interval of the differences), and "
+             f"the frames at which a variant's mean success curve first reaches plain PPO's final mean success "
+             f"({_fmt(ppo)}).", ""]
     body = []
     for variant, v in summary["variants"].items():
         reach = v["frames_to_ppo_final"]
+        d = v.get("auc_minus_ppo")
+        paired = "" if d is None else f"{_fmt_ci(d['diff'])}; {d['above']} / {d['equal']} / {d['below']}"
         body.append([VARIANT_LABELS.get(variant, variant), v["seeds"], v["last_frames"], _fmt_ci(v["final_success"]),
-                     _fmt_ci(v["auc_success"]), "not reached" if reach is None else str(reach)])
+                     _fmt_ci(v["auc_success"]), paired, "not reached" if reach is None else str(reach)])
     lines.append(markdown_table(["variant", "seeds", "frames", "final success", "AUC success",
+                                 "AUC minus PPO's, paired by seed; seeds above / equal / below",
                                  "frames to PPO's final success"], body))
     head = ["success", "CR", "progress [m]", "speed [m/s]", "env return", "actions"]
 

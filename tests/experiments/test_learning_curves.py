@@ -182,7 +182,7 @@ def curves_cfg(tmp_path: Path, **extra):
 
 
 def test_aggregation_of_hand_made_curves_gives_known_means_cis_and_auc(tmp_path):
-    from gapl.experiments.curves import auc, write_outputs
+    from gapl.experiments.curves import _fmt_ci, auc, write_outputs
 
     cfg = curves_cfg(tmp_path)
     runs = tmp_path / "runs" / "merge"
@@ -218,6 +218,13 @@ def test_aggregation_of_hand_made_curves_gives_known_means_cis_and_auc(tmp_path)
     gapl_aucs = [0.5, 0.375, 0.4375]
     half = t2 * torch.tensor(gapl_aucs, dtype=torch.float64).std().item() / math.sqrt(3)
     assert (lo, hi) == pytest.approx((sum(gapl_aucs) / 3 - half, sum(gapl_aucs) / 3 + half))
+    # paired by seed: GAPL - PPO = (0.25, 0, -0.0625), above on 1 seed, equal on 1, below on 1
+    d = v["gapl"]["auc_minus_ppo"]
+    diffs = [0.25, 0.0, -0.0625]
+    half_d = t2 * torch.tensor(diffs, dtype=torch.float64).std().item() / math.sqrt(3)
+    assert d["seeds"] == 3 and (d["above"], d["equal"], d["below"]) == (1, 1, 1)
+    assert d["diff"] == pytest.approx((sum(diffs) / 3, sum(diffs) / 3 - half_d, sum(diffs) / 3 + half_d))
+    assert v["ppo"]["auc_minus_ppo"] is None
     assert summary["ppo_final_success"] == pytest.approx(0.5)
     assert v["gapl"]["frames_to_ppo_final"] == 8 and v["ppo"]["frames_to_ppo_final"] == 8
     assert float(out[("gapl", "16")]["share_FASTER_mean"]) == pytest.approx(0.75)
@@ -225,6 +232,7 @@ def test_aggregation_of_hand_made_curves_gives_known_means_cis_and_auc(tmp_path)
     assert v["gapl"]["final"]["share_SLOWER"] == pytest.approx(0.25) and v["ppo"]["final"]["progress"] == 1.0
     md = (tmp_path / "out" / "curves.md").read_text()
     assert "## merge" in md and "GAPL" in md and "IDM/MOBIL" in md
+    assert f"| {_fmt_ci(d['diff'])}; 1 / 1 / 1 |" in md  # the paired column, GAPL's row
     # the last point's driving table and the baselines': success, CR, progress, speed, return, actions
     assert "| GAPL | 0.750 | 0.250 | 1.0 | 20.75 | 7.50 | FASTER 75 %, SLOWER 25 % |" in md
     assert "| IDM/MOBIL | 2 | 0.500 | 0.250 | 55.0 | 21.00 | 7.00 | IDLE 75 %, FASTER 25 % |" in md
