@@ -17,7 +17,10 @@ reward uses them), and prints, over the states the policy visits:
   probabilities with psi;
 * with ``--truth-rollouts K``, the same for the simulator's own psi on those states (K perturbed rollouts per
   action, ``gapl.effects.rollouts.simulate_effects``; ``--continuation`` as the grounder's warm-up), so the
-  grounder's advice can be told from the utility's.
+  grounder's advice can be told from the utility's;
+* with ``--llm``, the same for the LLM Effect Evaluator's psi, ``psi(o^LLM)`` with the grounder's statistics (what
+  ``preset=wo_sim`` pays; the default offline backend ``gapl-rules/v1``, the training prompt and horizon), and how
+  often its argmax is the grounder's and the simulator's.
 
 Results: ``docs/advice.md``, section "What the advice says on the states a policy visits".
 """
@@ -38,16 +41,17 @@ from gapl.actions import ACTION_NAMES  # noqa: E402
 
 
 def probe(checkpoint: str, grounder: str, scenario: str, seed: int, episodes: int, truth_rollouts: int = 0,
-          continuation: str = "repeat") -> dict:
+          continuation: str = "repeat", llm: bool = False) -> dict:
     """The per-state policy probabilities and grounder psi of ``episodes`` deterministic episodes of ``checkpoint``,
-    and with ``truth_rollouts`` K > 0 the simulator's psi (the mean effects of K perturbed rollouts per action,
-    L = 10, ``continuation`` after the first step) with the grounder's psi statistics."""
+    with ``truth_rollouts`` K > 0 the simulator's psi (the mean effects of K perturbed rollouts per action,
+    L = 10, ``continuation`` after the first step) and with ``llm`` the LLM's psi, both with the grounder's psi
+    statistics."""
     import torch
     from tensordict import TensorDict
 
     from gapl.envs import make_gym_env
     from gapl.evaluation.evaluate import episode_seeds
-    from gapl.evaluation.planners import _Grounder, load_policy_checkpoint
+    from gapl.evaluation.planners import _Grounder, _LLMEffects, load_policy_checkpoint
 
     logits, cfg = load_policy_checkpoint(checkpoint)
     if cfg["scenario"] != scenario:
@@ -56,14 +60,15 @@ def probe(checkpoint: str, grounder: str, scenario: str, seed: int, episodes: in
     g = _Grounder(grounder, scenario, n)
     env = make_gym_env(scenario, vehicles_count=n, **(cfg["env"].get("knobs") or {}))
     seq = int(cfg["ppo"]["seq_len"])
-    probs, psis, truth, returns = [], [], [], []
+    probs, psis, truth, llm_psis, returns = [], [], [], [], []
+    evaluator = _LLMEffects(scenario, None, int(cfg["warmup"]["horizon"]), cfg["env"].get("knobs") or {}) if llm else None
     if truth_rollouts:
         from gapl.effects.rollouts import RolloutConfig, simulate_effects
 
         rollout = RolloutConfig(horizon=10, num_rollouts=truth_rollouts, continuation=continuation)
     for episode in range(episodes):
         env_seed, _ = episode_seeds(seed, episode)
-        obs, _ = env.reset(seed=int(env_seed))
+        obs, info = env.reset(seed=int(env_seed))
         frames, done, ret = [np.asarray(obs, np.float32)] * seq, False, 0.0
         while not done:
             with torch.no_grad():
@@ -73,14 +78,16 @@ def probe(checkpoint: str, grounder: str, scenario: str, seed: int, episodes: in
             psis.append(g.psi(g.effects(obs)))
             if truth_rollouts:
                 truth.append(g.psi(simulate_effects(env, None, rollout, seed=len(truth))[0]))
-            obs, r, terminated, truncated, _ = env.step(int(lg.argmax()))
+            if evaluator is not None:
+                llm_psis.append(g.psi(evaluator.effects(obs, info)[0]))
+            obs, r, terminated, truncated, info = env.step(int(lg.argmax()))
             ret += float(r)
             done = terminated or truncated
             frames = [*frames[1:], np.asarray(obs, np.float32)]
         returns.append(ret)
     env.close()
     return {"probs": np.array(probs), "psi": np.array(psis), "truth": np.array(truth) if truth else None,
-            "returns": returns}
+            "llm": np.array(llm_psis) if llm_psis else None, "returns": returns}
 
 
 def summary(p: np.ndarray, s: np.ndarray) -> dict:
@@ -116,6 +123,8 @@ def main() -> None:
                     "per action at every visited state (slow: 5 K L simulated steps per state)")
     ap.add_argument("--continuation", default="repeat", help="the truth rollouts' reading after the first step "
                     "(gapl.effects.rollouts.CONTINUATIONS; the grounder's warm-up reading)")
+    ap.add_argument("--llm", action="store_true", help="also the LLM Effect Evaluator's psi at every visited state "
+                    "(the default offline backend gapl-rules/v1)")
     args = ap.parse_args()
     names = [a.removeprefix("LANE_") for a in ACTION_NAMES]
 
@@ -127,7 +136,7 @@ def main() -> None:
         if not path:
             raise SystemExit(f"error: --checkpoint {item!r} must be label=path")
         out = probe(path, args.grounder, args.scenario, args.seed, args.episodes, args.truth_rollouts,
-                    args.continuation)
+                    args.continuation, args.llm)
         st = summary(out["probs"], out["psi"])
         print(f"== {label} ({path}): {args.episodes} episodes of seed {args.seed}, {st['states']} states, env return "
               f"{np.mean(out['returns']):.2f}")
@@ -151,6 +160,23 @@ def main() -> None:
                   f"{tt['regret_policy']:.2f}")
             print(f"    grounder argmax = simulator argmax in "
                   f"{100 * float((out['psi'].argmax(1) == t.argmax(1)).mean()):.1f} % of the states")
+        if out["llm"] is not None:
+            m = out["llm"]
+            lt = summary(out["probs"], m)
+            print("  LLM Effect Evaluator (psi(o^LLM), the grounder's statistics) on the same states:")
+            print(f"    argmax share          {row(lt['grounder_argmax'])}")
+            print(f"    psi(a) - mean_b psi(b) {row(lt['advantage'])}")
+            print(f"    regret of always a    {row(lt['regret_constant'])}; of the policy's argmax "
+                  f"{lt['regret_policy']:.2f}")
+            print(f"    LLM argmax = grounder argmax in {100 * float((m.argmax(1) == out['psi'].argmax(1)).mean()):.1f} %"
+                  f" of the states; = policy argmax in {100 * lt['agreement']:.1f} %"
+                  + ("" if out["truth"] is None else
+                     f"; = simulator argmax in {100 * float((m.argmax(1) == out['truth'].argmax(1)).mean()):.1f} %"))
+            if out["truth"] is not None:
+                t = out["truth"]
+                rl = float((t.max(1) - t[np.arange(len(t)), m.argmax(1)]).mean())
+                rg = float((t.max(1) - t[np.arange(len(t)), out["psi"].argmax(1)]).mean())
+                print(f"    simulator regret of following the LLM's argmax {rl:.2f}, the grounder's {rg:.2f}")
 
 
 if __name__ == "__main__":
