@@ -19,7 +19,7 @@ reward uses them), and prints, over the states the policy visits:
   action, ``gapl.effects.rollouts.simulate_effects``; ``--continuation`` as the grounder's warm-up), so the
   grounder's advice can be told from the utility's;
 * with ``--llm``, the same for the LLM Effect Evaluator's psi, ``psi(o^LLM)`` with the grounder's statistics (what
-  ``preset=wo_sim`` pays; the default offline backend ``gapl-rules/v1``, the training prompt and horizon), and how
+  ``preset=wo_sim`` pays; the checkpoint's own LLM config, prompt and horizon), and how
   often its argmax is the grounder's and the simulator's.
 
 Results: ``docs/advice.md``, section "What the advice says on the states a policy visits".
@@ -61,7 +61,12 @@ def probe(checkpoint: str, grounder: str, scenario: str, seed: int, episodes: in
     env = make_gym_env(scenario, vehicles_count=n, **(cfg["env"].get("knobs") or {}))
     seq = int(cfg["ppo"]["seq_len"])
     probs, psis, truth, llm_psis, returns = [], [], [], [], []
-    evaluator = _LLMEffects(scenario, None, int(cfg["warmup"]["horizon"]), cfg["env"].get("knobs") or {}) if llm else None
+    evaluator = None
+    if llm:
+        from gapl.llm.evaluator import LLMConfig
+
+        evaluator = _LLMEffects(scenario, LLMConfig(**cfg["llm"]), int(cfg["warmup"]["horizon"]),
+                                cfg["env"].get("knobs") or {})
     if truth_rollouts:
         from gapl.effects.rollouts import RolloutConfig, simulate_effects
 
@@ -124,7 +129,7 @@ def main() -> None:
     ap.add_argument("--continuation", default="repeat", help="the truth rollouts' reading after the first step "
                     "(gapl.effects.rollouts.CONTINUATIONS; the grounder's warm-up reading)")
     ap.add_argument("--llm", action="store_true", help="also the LLM Effect Evaluator's psi at every visited state "
-                    "(the default offline backend gapl-rules/v1)")
+                    "(the checkpoint's LLM config)")
     args = ap.parse_args()
     names = [a.removeprefix("LANE_") for a in ACTION_NAMES]
 
