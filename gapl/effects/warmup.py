@@ -367,6 +367,17 @@ def generate_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     return out
 
 
+def dataset_on_disk(cfg: WarmupConfig) -> bool:
+    """True when ``cfg.out``'s ``meta.json`` names ``cfg``'s identity and size: a cheap check for time estimates
+    (the files are not verified; :func:`generate_warmup` does that before it reuses them)."""
+    try:
+        meta = json.loads((Path(cfg.out) / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return (isinstance(meta, dict) and meta.get("identity") == json.loads(json.dumps(cfg.identity()))
+            and meta.get("states") == cfg.states)
+
+
 def _finished(cfg: WarmupConfig, warn: bool = True) -> bool:
     """True when ``cfg.out`` holds an intact dataset of ``cfg``'s identity and size."""
     out = Path(cfg.out)

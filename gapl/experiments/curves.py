@@ -385,6 +385,16 @@ def _baseline_argv(cfg: CurvesConfig, scenario: str, baseline: str, out: Path) -
     return [sys.executable, str(EVAL_RECIPE), *(f"{k}={_cli_value(v)}" for k, v in args.items())]
 
 
+def _warmup_on_disk(main: dict[str, Any]) -> bool:
+    """Whether the warm-up data of the composed main-job config ``main`` is already on disk (then the plan's first
+    run reuses it and its estimate leaves the warm-up out)."""
+    from gapl.decision.config import TrainRunConfig
+    from gapl.effects.warmup import dataset_on_disk
+
+    run = TrainRunConfig.from_dict(main)
+    return dataset_on_disk(run.warmup.config(run.scenario, run.env))
+
+
 def make_plan(cfg: CurvesConfig) -> list[Job]:
     """The jobs in order: per scenario the training runs (variants with a grounder first, so the first
     run makes the warm-up data and the grounder every later run reuses), then the baselines."""
@@ -400,7 +410,7 @@ def make_plan(cfg: CurvesConfig) -> list[Job]:
             for variant in order:
                 out = Path(cfg.runs) / scenario / f"{variant}-s{seed}"
                 t = est["run_start_s"] + cfg.frames / est["train_frames_per_s"][scenario] + eval_s
-                if first:
+                if first and not _warmup_on_disk(main):
                     t += main["warmup"]["samples"] / est["warmup_samples_per_s"][scenario]
                 jobs.append(Job("train", scenario, f"{variant}-s{seed}", out,
                                 _train_argv(cfg, scenario, variant, seed, out), t, variant, seed))

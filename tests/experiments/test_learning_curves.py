@@ -255,6 +255,28 @@ def test_bad_plan_input_names_the_field_before_any_work(tmp_path):
     assert not (tmp_path / "runs").exists() and not (tmp_path / "out").exists()
 
 
+def test_estimate_counts_the_warmup_only_when_its_data_is_not_on_disk(tmp_path):
+    from gapl.decision.config import TrainRunConfig
+    from gapl.experiments.curves import make_plan
+
+    wu = tmp_path / "wu"
+    cfg = curves_cfg(tmp_path, train={"ppo": {"frames_per_batch": 8}, "warmup": {"out": str(wu), "samples": 400}})
+    before = [j.estimate_s for j in make_plan(cfg)]
+    warmup_s = 400 / cfg.estimate["warmup_samples_per_s"]["merge"]
+    assert before[0] - before[1] == pytest.approx(warmup_s)  # the first run makes the data; the second, same kind
+    run = TrainRunConfig.from_dict(cfg.main["merge"])
+    wcfg = run.warmup.config(run.scenario, run.env)
+    wu.mkdir()
+    for meta, counted in (({"identity": wcfg.identity(), "states": wcfg.states - 1}, True),  # another size
+                          ({"identity": {**wcfg.identity(), "horizon": 3}, "states": wcfg.states}, True),
+                          ({"identity": wcfg.identity(), "states": wcfg.states}, False)):
+        (wu / "meta.json").write_text(json.dumps(meta))
+        first = make_plan(cfg)[0].estimate_s
+        assert first == pytest.approx(before[0] if counted else before[0] - warmup_s)
+    (wu / "meta.json").write_text("{not json")
+    assert make_plan(cfg)[0].estimate_s == pytest.approx(before[0])
+
+
 # ======================================================================== the plan end to end
 
 
