@@ -384,12 +384,12 @@ def _finished(cfg: WarmupConfig, warn: bool = True) -> bool:
     if not (out / "meta.json").exists():
         return False
     try:
-        _, meta = verify_warmup(out)
+        verify_warmup(out)
     except (WarmupDataError, FileNotFoundError) as err:
         if warn:
             log.warning("%s: rebuilding the dataset from the chunks", getattr(err, "problem", err))
         return False
-    return meta.get("identity") == json.loads(json.dumps(cfg.identity())) and meta.get("states") == cfg.states
+    return dataset_on_disk(cfg)
 
 
 def _generate(cfg: WarmupConfig, progress: bool) -> None:
