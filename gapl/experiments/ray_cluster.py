@@ -134,9 +134,17 @@ def connect(cluster: ClusterConfig, workers: int, prefix: str = "cluster") -> It
     import ray
 
     if cluster.embedded:
-        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # one node on 127.0.0.1, no interface IP
-        ctx = ray.init(address="local", num_cpus=workers, include_dashboard=cluster.dashboard,
-                       log_to_driver=False, logging_level="ERROR")
+        # one node on 127.0.0.1, no interface IP: read by the processes ray.init starts, so it is set for the
+        # call only (left in os.environ, it would make a later `ray start` of a worker node refuse to join)
+        key = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+        ours = key not in os.environ  # a user's own setting is kept
+        os.environ.setdefault(key, "0")
+        try:
+            ctx = ray.init(address="local", num_cpus=workers, include_dashboard=cluster.dashboard,
+                           log_to_driver=False, logging_level="ERROR")
+        finally:
+            if ours:
+                del os.environ[key]
     else:
         ctx = ray.init(address=cluster.address, log_to_driver=False, logging_level="ERROR")
     try:

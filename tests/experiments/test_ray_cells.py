@@ -149,6 +149,7 @@ def two_node_cluster():
     """A head (127.0.0.2) and a worker node (127.0.0.3), one CPU each, token authentication; started
     once for this module's cluster tests (the subprocesses they start get its ``env``)."""
     env = dict(os.environ, RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=secrets.token_hex(32), RAY_USAGE_STATS_ENABLED="0")
+    env.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)  # "0" (an embedded Ray's setting) refuses a second node
     port = free_port("127.0.0.2")
     temp = tempfile.mkdtemp(prefix="rayt", dir="/tmp")  # short: Ray's socket paths live under it
     logs = Path(temp)
@@ -292,8 +293,8 @@ def test_training_with_the_ray_collector_on_a_two_node_cluster(tmp_path, two_nod
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     history = json.loads((tmp_path / "run" / "history.json").read_text())
     assert summary["frames"] == 64 and [h["frames"] for h in history] == [32, 64]
-    llm = summary["llm_train"]  # the 2 first resets, the 64 steps, one reset per finished episode
-    assert llm["steps"] == 2 + 64 + sum(h["episodes"] for h in history) and llm["calls"] == llm["cache_misses"]
+    llm = summary["llm_train"]  # collector.effects=auto is batch: the 64 root states, evaluated in the main process
+    assert llm["steps"] == 64 and llm["calls"] == llm["cache_misses"]
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     assert state["frames"] == 64 and state["batch"] == 2
     actor, _ = make_actor_critic(Categorical(5), 4, 5, 5, d_model=16)
