@@ -18,7 +18,9 @@ Also the actor's decision latency at batch 1 (one observation stack [4, N, 5]), 
     python bench/bench_pipeline.py --ratio-repeats R [--scenarios highway] [--frames 768]
 
 instead runs plain PPO and GAPL under ``multi_sync`` alternately R times per scenario and prints the
-GAPL / plain ratio of each pair and their median (one pair's ratio moves with the machine's load), and
+GAPL / plain ratio of each pair and their median (one pair's ratio moves with the machine's load;
+``--gapl-effects batch step``: one GAPL run per ``collector.effects`` value in each round;
+``--frozen-policy``: ``ppo.lr=0``, the initial policy in every run), and
 the steady-state CPU time per frame of the main process and its workers (``/proc``): plain CPU / GAPL CPU
 is the ratio a CPU-bound run would reach with both cores kept busy. On a shared VM the CPU time per frame
 moves too (docs/benchmarks.md), so read medians over pairs either way.
@@ -65,8 +67,11 @@ class _Clock:
 
     def __init__(self):
         self.marks: list[tuple[int, float, float]] = []
+        self.episodes = 0  # episodes that ended in the steady-state batches (after the first)
 
     def log(self, row, step):
+        if self.marks:
+            self.episodes += int(row["episodes"])
         self.marks.append((int(step), time.perf_counter(), _cpu_seconds()))
 
     def close(self):
@@ -80,10 +85,11 @@ def _recipe():
 
 
 def train_fps(recipe, scenario: str, preset: str, kind: str, frames: int, tmp: Path, ckpt: Path,
-              *collector: str) -> tuple[float, float, float]:
+              *collector: str) -> tuple[float, float, float, int]:
     """(steady-state training frames/s, seconds from the start to the end of the first batch, steady-state
-    CPU ms per frame of the main process and its local workers); ``collector``: more ``collector.*``
-    overrides (e.g. ``collector.backend=ray``, whose actors' CPU time is not counted)."""
+    CPU ms per frame of the main process and its local workers, episodes ended in the steady-state batches);
+    ``collector``: more overrides (``collector.*``, e.g. ``collector.backend=ray``, whose actors' CPU time is
+    not counted, or any other key of the recipe's config)."""
     import torch
     from omegaconf import OmegaConf
 
@@ -102,7 +108,7 @@ def train_fps(recipe, scenario: str, preset: str, kind: str, frames: int, tmp: P
     t0 = time.perf_counter()
     recipe.train(cfg, ckpt, (torch.zeros(4), torch.ones(4)), run, logger=clock)
     (f0, t1, c1), (f1, t2, c2) = clock.marks[0], clock.marks[-1]
-    return (f1 - f0) / (t2 - t1), t1 - t0, 1e3 * (c2 - c1) / (f1 - f0)
+    return (f1 - f0) / (t2 - t1), t1 - t0, 1e3 * (c2 - c1) / (f1 - f0), clock.episodes
 
 
 def main():
@@ -119,6 +125,12 @@ def main():
     p.add_argument("--ratio-repeats", type=int, default=0, metavar="R",
                    help="instead: R alternating multi_sync runs of plain PPO and GAPL per scenario, and the "
                         "GAPL / plain ratio of each pair with their median")
+    p.add_argument("--frozen-policy", action="store_true",
+                   help="with --ratio-repeats: ppo.lr=0 ppo.distiller_lr=0, so every run drives the initial policy and "
+                        "the envs reset about as often in every run (the episode counts are printed; the sampled "
+                        "actions still differ between presets)")
+    p.add_argument("--gapl-effects", nargs="+", default=["auto"], choices=["auto", "batch", "step"],
+                   help="with --ratio-repeats: the GAPL runs' collector.effects (one GAPL run per value and round)")
     a = p.parse_args()
     if a.ray:
         return ray_table(a)
@@ -181,35 +193,41 @@ def _grounder(tmp: Path, scenario: str) -> Path:
 
 
 def ratio_table(a) -> None:
-    """Issue 15's GAPL / plain ratio under ``multi_sync``, on a noisy machine: ``--ratio-repeats`` pairs
-    of runs (plain PPO, then GAPL, alternating), the ratio of each pair and the median ratio."""
+    """Issue 15's GAPL / plain ratio under ``multi_sync``, on a noisy machine: ``--ratio-repeats`` rounds of
+    runs (plain PPO, then GAPL with each ``--gapl-effects``, the order rotated every round), the ratio of each
+    GAPL run to its round's plain run, and the median ratio."""
     tmp = Path(tempfile.mkdtemp(prefix="bench-ratio-"))
     recipe = _recipe()
+    frozen = ("ppo.lr=0", "ppo.distiller_lr=0") if a.frozen_policy else ()
+    variants = [("plain", "wo_distiller", frozen)] + [
+        (f"GAPL, effects={e}", "gapl", (*frozen, f"collector.effects={e}")) for e in a.gapl_effects]
     rows = []
     for scenario in a.scenarios:
         ckpt = _grounder(tmp, scenario)
-        pairs, cpu = [], []
+        fps, cpu, eps = ({v[0]: [] for v in variants} for _ in range(3))
         for rep in range(a.ratio_repeats):
-            fps, ms = {}, {}
-            for preset in ("wo_distiller", "gapl"):
-                fps[preset], _, ms[preset] = train_fps(recipe, scenario, preset, "multi_sync", a.frames,
-                                                       tmp / f"r{rep}", ckpt)
-            pairs.append((fps["wo_distiller"], fps["gapl"]))
-            cpu.append((ms["wo_distiller"], ms["gapl"]))
-            print(f"{scenario} pair {rep + 1}: plain {pairs[-1][0]:.1f}, GAPL {pairs[-1][1]:.1f} frames/s, "
-                  f"GAPL / plain {pairs[-1][1] / pairs[-1][0]:.3f}; CPU ms per frame plain {cpu[-1][0]:.2f}, "
-                  f"GAPL {cpu[-1][1]:.2f}", flush=True)
-        rows.append((scenario, pairs, cpu))
-    print(_setup_line(a.frames, "multi_sync (2 workers), "))
-    print("| scenario | pairs | plain frames/s (median) | GAPL frames/s (median) | GAPL / plain per pair | "
-          "median ratio | CPU ms per frame, plain / GAPL (medians) | plain CPU / GAPL CPU |\n"
-          "|---|---|---|---|---|---|---|---|")
-    for scenario, pairs, cpu in rows:
-        ratios = [g / p for p, g in pairs]
-        cp, cg = statistics.median(p for p, _ in cpu), statistics.median(g for _, g in cpu)
-        print(f"| {scenario} | {len(pairs)} | {statistics.median(p for p, _ in pairs):.1f} | "
-              f"{statistics.median(g for _, g in pairs):.1f} | {', '.join(f'{r:.2f}' for r in ratios)} | "
-              f"**{statistics.median(ratios):.2f}** | {cp:.2f} / {cg:.2f} | {cp / cg:.2f} |")
+            order = variants[rep % len(variants):] + variants[:rep % len(variants)]
+            for name, preset, overrides in order:
+                f, _, ms, episodes = train_fps(recipe, scenario, preset, "multi_sync", a.frames, tmp / f"r{rep}",
+                                               ckpt, *overrides)
+                fps[name].append(f)
+                cpu[name].append(ms)
+                eps[name].append(episodes)
+            print(f"{scenario} round {rep + 1}: " + ", ".join(
+                f"{n} {fps[n][-1]:.1f} frames/s ({cpu[n][-1]:.2f} CPU ms/frame, {eps[n][-1]} episodes)"
+                for n, _, _ in variants)
+                + "; GAPL / plain " + ", ".join(f"{fps[n][-1] / fps['plain'][-1]:.3f}" for n, _, _ in variants[1:]),
+                flush=True)
+        rows.append((scenario, fps, cpu))
+    print(_setup_line(a.frames, "multi_sync (2 workers), " + ("frozen policy (ppo.lr=0), " if frozen else "")))
+    print("| scenario | runs | rounds | frames/s (median) | GAPL / plain per round | median ratio | CPU ms per frame "
+          "(median) |\n|---|---|---|---|---|---|---|")
+    for scenario, fps, cpu in rows:
+        for name, _, _ in variants:
+            ratios = [g / p for p, g in zip(fps["plain"], fps[name], strict=True)]
+            ratio = "" if name == "plain" else f"{', '.join(f'{r:.2f}' for r in ratios)} | **{statistics.median(ratios):.2f}**"
+            print(f"| {scenario} | {name} | {len(fps[name])} | {statistics.median(fps[name]):.1f} | "
+                  f"{ratio or ' | '} | {statistics.median(cpu[name]):.2f} |")
 
 
 def ray_table(a) -> None:

@@ -506,17 +506,20 @@ def test_main_job_kill9_resume_flaky_provider_and_no_secret_in_artifacts(tmp_pat
 
 
 # collector.kind=single checks the failure ratio after every state: the run stops at the 6th failed
-# state, 6 x (1 try + 1 retry) requests after the provider check. multi_sync checks it once per
-# collected batch in the main process: at least the whole first batch (the reset state + 8 steps of
-# the one env, 9 x 2 requests) is asked, and the worker may have asked a state or two of the next
-# one when the main process stops it; never a second whole batch.
-@pytest.mark.parametrize("collector, expected", [("single", (1 + 12, 1 + 12)), ("multi_sync", (1 + 18, 1 + 34))])
+# state, 6 x (1 try + 1 retry) requests after the provider check. multi_sync (collector.effects=batch, the
+# default's choice) evaluates the first collected batch's 8 root states in the main process in one evaluator
+# call, then checks: 8 x 2 requests. With collector.effects=step the workers evaluate the states as they step
+# and the main process checks once per batch: at least the whole first batch (the reset state + 8 steps of
+# the one env, 9 x 2 requests) is asked, and the worker may have asked a state or two of the next one when the
+# main process stops it; never a second whole batch.
+@pytest.mark.parametrize("collector, expected", [("single", (1 + 12, 1 + 12)), ("multi_sync", (1 + 16, 1 + 16)),
+                                                 ("multi_sync collector.effects=step", (1 + 18, 1 + 34))])
 def test_main_job_stops_when_the_provider_keeps_failing(tmp_path, shared_stages, monkeypatch, collector, expected):
     monkeypatch.setenv("OPENAI_API_KEY", SECRET)
     with FakeOpenAI(default="500") as srv:
         res = subprocess.run(main_job(tmp_path, shared_stages, "llm.model=openai/fake-model",
                                       f"llm.api_base={srv.api_base}", "llm.num_retries=1", "llm.failure_window=6",
-                                      "ppo.total_frames=32", f"collector.kind={collector}"),
+                                      "ppo.total_frames=32", *f"collector.kind={collector}".split()),
                              cwd=tmp_path, capture_output=True, text=True, timeout=400)
         requests = len(srv.requests)
     assert res.returncode == 2, res.stderr[-3000:]

@@ -115,6 +115,7 @@ def make_gapl_env(
     evaluator=None,
     batched: str = "parallel",
     reward_stages: bool = True,
+    effect_stages: bool = True,
 ):
     """The transformed env of one preset: ``ParallelEnv(num_envs)`` (or one env) + the GAPL stages.
 
@@ -126,6 +127,9 @@ def make_gapl_env(
     DistillerTransform and ShapedRewardTransform (``reward`` stays the env reward, summed into
     ``("gapl", "episode_env_reward")``): the env side of :class:`TrainingCollection`'s
     ``multi_sync`` collection, whose :class:`RewardStages` apply them in the main process.
+    ``effect_stages=False`` (only with ``reward_stages=False``) leaves out LLMEffectTransform and
+    GrounderTransform too: the env side of ``collector.effects=batch``, whose :class:`EffectStages` evaluate the
+    batch's states in the main process.
     ``env_grid`` (``{knob: [values]}``, :class:`gapl.envs.grid.EnvGrid`): each env draws one cell per
     episode from its seed (:class:`gapl.envs.grid.GridEnvWrapper`; the td carries
     :data:`gapl.envs.grid.GRID_INFO_KEYS`); ``None``: every episode at ``env_knobs``.
@@ -166,11 +170,13 @@ def make_gapl_env(
         base.set_seed(seed)
     preset = get_preset(preset)
     w_llm, w_gro, w_env = preset.weights(*weights)
+    if not effect_stages and reward_stages:
+        raise ValueError("effect_stages=False needs reward_stages=False: the reward stages read the effects at every step")
     stages = []
-    if preset.uses_llm:
+    if preset.uses_llm and effect_stages:
         stages.append(LLMEffectTransform(scenario, llm_config, horizon=horizon, top_n=top_n, env_knobs=env_knobs,
                                          evaluator=evaluator))
-    if preset.uses_grounder:
+    if preset.uses_grounder and effect_stages:
         stages.append(GrounderTransform(grounder_checkpoint, scenario=scenario, n_vehicles=vehicles_count))
     if preset.shapes_reward and not reward_stages:  # the env reward, summed as in the full stack
         sums = RewardSum(in_keys=["reward"], out_keys=[("gapl", "episode_env_reward")])
@@ -209,12 +215,12 @@ def run_config(cfg):
 
 def make_gapl_env_from_config(cfg, grounder_checkpoint, distiller, reward_norm, evaluator, *,
                               num_envs: int, seed: int | None, update_reward_norm: bool = True,
-                              batched: str = "parallel", reward_stages: bool = True):
+                              batched: str = "parallel", reward_stages: bool = True, effect_stages: bool = True):
     """:func:`make_gapl_env` from a main-job config (:class:`gapl.decision.config.TrainRunConfig`, or a
     run's stored config dict: :func:`run_config`; its ``decision``, ``warmup``, ``ppo`` and ``env``
     sections): the env of training (``update_reward_norm=True``), of the final evaluation and of
-    shaped-return replays (``False``: ``Nor(r_env)`` frozen). ``batched``, ``reward_stages``: as in
-    :func:`make_gapl_env`."""
+    shaped-return replays (``False``: ``Nor(r_env)`` frozen). ``batched``, ``reward_stages``, ``effect_stages``: as
+    in :func:`make_gapl_env`."""
     cfg = run_config(cfg)
     d = cfg.decision
     return make_gapl_env(
@@ -224,13 +230,16 @@ def make_gapl_env_from_config(cfg, grounder_checkpoint, distiller, reward_norm, 
         env_reward_norm=d.env_reward_norm, update_reward_norm=update_reward_norm, weights=d.weights,
         top_n=d.top_n, horizon=cfg.warmup.horizon, seq_len=cfg.ppo.seq_len,
         vehicles_count=cfg.env.vehicles_count, env_knobs=dict(cfg.env.knobs), env_grid=cfg.env.grid, seed=seed,
-        evaluator=evaluator, batched=batched, reward_stages=reward_stages)
+        evaluator=evaluator, batched=batched, reward_stages=reward_stages, effect_stages=effect_stages)
 
 
 COLLECTOR_KINDS = ("multi_sync", "single")
 """``collector.kind`` of the main job (see :class:`TrainingCollection`)."""
 COLLECTOR_BACKENDS = ("local", "ray")
 """``collector.backend`` of the main job: where the collector's workers run (see :class:`TrainingCollection`)."""
+COLLECTOR_EFFECTS = ("auto", "batch", "step")
+"""``collector.effects`` of the main job: when the LLM stage and the grounder evaluate the states (see
+:meth:`CollectorConfig.effects_mode`)."""
 
 
 @dataclass(frozen=True)
@@ -256,6 +265,11 @@ class CollectorConfig:
                                  "CPUs (stopped at the end); auto | ray://host:port | host:port joins that running "
                                  "cluster (every node needs this Python environment and the grounder checkpoint's "
                                  "path; see gapl.experiments.ray_cluster)")
+    effects: str = option("auto", "batch: the LLM stage and the grounder evaluate each collected batch's states in the "
+                          "main process, one LLM evaluator call and one grounder pass per batch (multi_sync only; "
+                          "not with decision.mask_actions, whose policy reads the LLM's candidates at every step) | "
+                          "step: they are env transforms, run at every step in the workers | auto: batch where "
+                          "allowed, else step (docs/benchmarks.md)", choices=COLLECTOR_EFFECTS)
     connect_timeout_s: float = option(30.0, "backend=ray: seconds the cluster at `address` has to answer before the "
                                       "run stops with an error naming collector.address", min=1.0, max=600.0)
 
@@ -275,6 +289,18 @@ class CollectorConfig:
             from gapl.experiments.ray_cluster import address_target
 
             address_target(self.address, "collector.address")
+
+    def effects_mode(self, mask_actions: bool) -> str:
+        """``batch`` or ``step``: ``effects`` with ``auto`` resolved (``batch`` unless ``kind=single`` or
+        ``mask_actions``); ``ConfigError`` naming both fields where ``effects=batch`` is not allowed."""
+        if self.effects == "batch" and (self.kind == "single" or mask_actions):
+            why = ("collector.kind=single runs the reward stages inside the env, at every step" if self.kind == "single"
+                   else "decision.mask_actions=true: the policy reads the LLM's candidates at every step")
+            raise ConfigError(f"collector.effects='batch' evaluates the states after the batch is collected, but {why}; "
+                              "allowed: collector.effects=step or auto")
+        if self.effects != "auto":
+            return self.effects
+        return "step" if (self.kind == "single" or mask_actions) else "batch"
 
     def workers_for(self, num_envs: int) -> int:
         """The worker processes ``multi_sync`` starts for ``num_envs`` envs: the largest divisor of
@@ -339,6 +365,54 @@ class RewardStages:
         return batch
 
 
+class EffectStages:
+    """LLMEffectTransform and GrounderTransform applied to collected batches in the main process
+    (``collector.effects=batch``).
+
+    A batch ``[num_envs, T]`` of an env side without the two stages gets, at every root state (the state each
+    action was taken in), the keys they write inside the env: ``o^LLM``, its validity and the LLM's candidates
+    (one :meth:`gapl.llm.evaluator.LLMEffectEvaluator.evaluate` call for the batch's states, in time order,
+    all envs of a step together, as the in-env stage sees them) and ``o^GRO`` (one grounder pass). The reward
+    stages and the distiller loss read exactly these root keys.
+
+    What differs from the in-env stages: those also evaluate every next state, including an episode's last
+    one, whose effects nothing reads (the reset state's take its place), so here each state is evaluated once and
+    the LLM counters count the batch's root states; the ``("next", "gapl", ...)`` effect keys are not written.
+    The LLM's effects are the same bit for bit (the same prompts); the grounder's agree to float rounding
+    (about 1e-6: one pass over the batch instead of one per step, and the matmuls block by batch size).
+
+    Args:
+        cfg: the run's config (:func:`run_config`).
+        grounder_checkpoint: the grounder of presets with one (else unused).
+        evaluator: the run's :class:`gapl.llm.evaluator.LLMEffectEvaluator` (presets with the LLM stage): its
+            counters, cache and ``llm.max_failure_ratio`` check are the run's.
+    """
+
+    def __init__(self, cfg, grounder_checkpoint, evaluator):
+        from gapl.transforms import GrounderTransform, LLMEffectTransform
+
+        cfg = run_config(cfg)
+        preset = cfg.preset_spec
+        self.llm = (LLMEffectTransform(cfg.scenario, cfg.llm, horizon=cfg.warmup.horizon, top_n=cfg.decision.top_n,
+                                       env_knobs=dict(cfg.env.knobs), evaluator=evaluator)
+                    if preset.uses_llm else None)
+        self.grounder = (GrounderTransform(str(grounder_checkpoint), scenario=cfg.scenario,
+                                           n_vehicles=cfg.env.vehicles_count) if preset.uses_grounder else None)
+        self.stages = [t for t in (self.llm, self.grounder) if t is not None]
+
+    def __call__(self, batch):
+        n, steps = batch.shape
+        keys = {k for t in self.stages for k in t.in_keys} | ({"grid_lanes_count"} if self.llm is not None else set())
+        states = batch.select(*keys, strict=False).transpose(0, 1).contiguous().reshape(-1)  # time order
+        for stage in self.stages:
+            stage._call(states)
+        states = states.reshape(steps, n).transpose(0, 1)
+        for stage in self.stages:
+            for key in stage.out_keys:
+                batch.set(key, states.get(key).contiguous())
+        return batch
+
+
 def _counter_fields() -> tuple[str, ...]:
     """The :class:`gapl.llm.evaluator.LLMCounters` fields a ``multi_sync`` worker reports to the main process."""
     from dataclasses import fields
@@ -350,16 +424,18 @@ def _counter_fields() -> tuple[str, ...]:
 
 class _WorkerEnv:
     """Picklable factory of one worker's env (``multi_sync`` process or ``backend=ray`` actor):
-    ``SerialEnv`` of its envs + the env-side stages, with its own LLM evaluator when ``llm`` is true.
+    ``SerialEnv`` of its envs + the env-side stages, with its own LLM evaluator when ``llm`` is true
+    (``effect_stages=False``, ``collector.effects=batch``: without the LLM stage and the grounder).
     ``multi_sync`` passes ``counters``: the evaluator writes its counters into row ``row`` of that
     float64 memmap after every ``evaluate``, without a flush (the main process reads the file between
     batches, when workers are idle); a Ray actor's counters are read from its env instead (``counters=None``:
     :meth:`TrainingCollection._gather_counters`)."""
 
     def __init__(self, cfg, grounder_checkpoint, num_envs: int, seed: int | None,
-                 counters: str | None, row: int, n_rows: int, llm: bool):
+                 counters: str | None, row: int, n_rows: int, llm: bool, effect_stages: bool = True):
         self.cfg, self.grounder_checkpoint, self.num_envs, self.seed = cfg, grounder_checkpoint, num_envs, seed
         self.counters, self.row, self.n_rows, self.llm = counters, row, n_rows, llm
+        self.effect_stages = effect_stages
 
     def __call__(self):
         import dataclasses
@@ -388,7 +464,8 @@ class _WorkerEnv:
 
             evaluator.evaluate = evaluate_and_report
         return make_gapl_env_from_config(self.cfg, self.grounder_checkpoint, None, None, evaluator,
-                                         num_envs=self.num_envs, seed=self.seed, batched="serial", reward_stages=False)
+                                         num_envs=self.num_envs, seed=self.seed, batched="serial", reward_stages=False,
+                                         effect_stages=self.effect_stages)
 
 
 class TrainingCollection:
@@ -416,6 +493,11 @@ class TrainingCollection:
       (``collector.address``); the actors' LLM counters are read from their envs after each batch
       (``get_distant_attr``). The env-side stages run in the actors (next to the envs, one transfer
       per batch) and the reward side here, as for ``multi_sync``.
+    * ``collector.effects=batch`` (what ``auto`` picks for ``multi_sync`` without ``decision.mask_actions``):
+      the workers (or actors) step the envs and the frame stack only; the LLM stage and the grounder evaluate
+      each batch's states here, before the reward stages (:class:`EffectStages`: one LLM evaluator call and one
+      grounder pass per batch instead of one per step and worker), with the run's own evaluator, so there
+      are no worker counters to gather.
 
     Attributes:
         env: an env with the training specs (``single``: the training env itself).
@@ -429,10 +511,12 @@ class TrainingCollection:
         self.backend, self._collector_cfg = collector.backend, collector
         self.num_envs = cfg.ppo.num_envs
         self.workers = collector.workers_for(self.num_envs)
+        self.effects = collector.effects_mode(cfg.decision.mask_actions and cfg.preset_spec.uses_llm)
         self._collector = None
         self._counters_path = None
         self._ray = contextlib.ExitStack()
-        self.reward_stages = None
+        self.reward_stages = self.effect_stages = None
+        self._worker_llm = False
         if self.kind == "single":
             self.env = make_gapl_env_from_config(cfg, grounder_checkpoint, distiller, reward_norm, evaluator,
                                                  num_envs=self.num_envs, seed=seed)
@@ -441,7 +525,9 @@ class TrainingCollection:
 
         import numpy as np
 
-        if evaluator is not None:
+        in_workers = self.effects == "step"
+        self._worker_llm = evaluator is not None and in_workers  # the LLM stage runs in the workers
+        if self._worker_llm:
             self._base = {f: getattr(evaluator.counters, f) for f in _counter_fields()}
             if self.backend == "local":
                 fd, self._counters_path = tempfile.mkstemp(prefix="gapl-llm-counters-", suffix=".f64")
@@ -451,10 +537,13 @@ class TrainingCollection:
         per = self.num_envs // self.workers
         self._factories = [
             _WorkerEnv(cfg, grounder_checkpoint, per, None if seed is None else seed + 10_007 * i,
-                       self._counters_path, i, self.workers, llm=evaluator is not None) for i in range(self.workers)]
+                       self._counters_path, i, self.workers, llm=self._worker_llm, effect_stages=in_workers)
+            for i in range(self.workers)]
         # the specs (policy construction) from one env of the env side, built here and never stepped
         self.env = make_gapl_env_from_config(cfg, grounder_checkpoint, None, None, evaluator, num_envs=1,
-                                             seed=None, batched="serial", reward_stages=False)
+                                             seed=None, batched="serial", reward_stages=False, effect_stages=in_workers)
+        if not in_workers and (cfg.preset_spec.uses_llm or cfg.preset_spec.uses_grounder):
+            self.effect_stages = EffectStages(cfg, grounder_checkpoint, evaluator)
         if cfg.preset_spec.shapes_reward:
             self.reward_stages = RewardStages(cfg, distiller, reward_norm)
 
@@ -504,17 +593,19 @@ class TrainingCollection:
         return collector
 
     def postprocess(self, batch):
-        """The batch as training reads it: reward stages applied, LLM counters gathered (``multi_sync``,
-        ``backend=ray``)."""
+        """The batch as training reads it: effect stages (``collector.effects=batch``) and reward stages applied,
+        the workers' LLM counters gathered (``multi_sync``, ``backend=ray``, ``collector.effects=step``)."""
         if self.kind == "single":
             return batch
         if tuple(batch.shape[:1]) != (self.num_envs,) or batch.ndim != 2:
             # multi_sync, one env per worker: [workers * T], each worker's steps in a row;
             # backend=ray: [workers, envs per worker, T] (or [workers, T]), stacked
             batch = batch.reshape(self.num_envs, -1)
+        if self.effect_stages is not None:  # the run's evaluator: its counters and failure-ratio check
+            batch = self.effect_stages(batch)
         if self.reward_stages is not None:
             batch = self.reward_stages(batch)
-        if self.evaluator is not None:
+        if self._worker_llm:
             self._gather_counters()
             from gapl.transforms import LLM_VALID_KEY
 
@@ -548,10 +639,10 @@ class TrainingCollection:
     def close(self) -> None:
         """Shut the collector (and its workers) down, close the envs and stop an embedded Ray; idempotent."""
         if self._collector is not None:
-            if self.backend == "ray" and self.evaluator is not None and self._collector.remote_collectors:
+            if self.backend == "ray" and self._worker_llm and self._collector.remote_collectors:
                 self._gather_counters()  # the actors' last counts (after the last batch they are final)
             self._collector.shutdown()
-            if self.backend == "local" and self.kind == "multi_sync" and self.evaluator is not None:
+            if self.backend == "local" and self.kind == "multi_sync" and self._worker_llm:
                 self._gather_counters()
             self._collector = None
         self._ray.close()

@@ -48,28 +48,40 @@ def _cycle_policy():
     return policy
 
 
-def test_reward_stages_in_main_process_equal_the_in_env_stack(tmp_path):
-    """multi_sync's split (env side in workers, distiller + shaped reward after collection) gives the
-    single stack's rewards bit for bit, across episode ends, and the same Nor(r_env) statistics."""
-    from gapl.decision.pipeline import RewardStages, make_gapl_env_from_config
-    from gapl.decision.utility import Distiller, RunningNorm
+def _setup(tmp_path):
+    """(grounder checkpoint, a distiller of its statistics, the tiny merge config) of the split tests."""
+    from gapl.decision.utility import Distiller
     from gapl.grounder.train import load_grounder
-    from gapl.transforms import ADVICE_REWARD_KEY, ENV_REWARD_KEY, U_ENV_KEY, U_GRO_KEY, U_LLM_KEY
 
     ckpt = _grounder(tmp_path)
     g, _ = load_grounder(ckpt)
-    distiller = Distiller(g.target_mean, g.target_std)
-    cfg = _cfg(kind="multi_sync", workers=1)
+    return ckpt, Distiller(g.target_mean, g.target_std), _cfg(kind="multi_sync", workers=1)
+
+
+def _rollout(cfg, ckpt, distiller, *, reward_stages: bool, effect_stages: bool = True):
+    """45 steps of 2 serial envs (several episodes) with the cycling policy: ``(td, Nor(r_env), evaluator)``."""
+    from gapl.decision.pipeline import make_gapl_env_from_config
+    from gapl.decision.utility import RunningNorm
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
 
+    norm, ev = RunningNorm(), LLMEffectEvaluator(LLMConfig(cache_path=None))
+    env = make_gapl_env_from_config(cfg, ckpt, distiller, norm, ev, num_envs=2, seed=3, batched="serial",
+                                    reward_stages=reward_stages, effect_stages=effect_stages)
+    td = env.rollout(45, _cycle_policy(), break_when_any_done=False)  # [2, 45]
+    env.close()
+    return td, norm, ev
+
+
+def test_reward_stages_in_main_process_equal_the_in_env_stack(tmp_path):
+    """multi_sync's split (env side in workers, distiller + shaped reward after collection) gives the
+    single stack's rewards bit for bit, across episode ends, and the same Nor(r_env) statistics."""
+    from gapl.decision.pipeline import RewardStages
+    from gapl.transforms import ADVICE_REWARD_KEY, ENV_REWARD_KEY, U_ENV_KEY, U_GRO_KEY, U_LLM_KEY
+
+    ckpt, distiller, cfg = _setup(tmp_path)
     norms, batches = [], []
     for split in (False, True):
-        norm = RunningNorm()
-        ev = LLMEffectEvaluator(LLMConfig(cache_path=None))
-        env = make_gapl_env_from_config(cfg, ckpt, distiller, norm, ev, num_envs=2, seed=3, batched="serial",
-                                        reward_stages=not split)
-        td = env.rollout(45, _cycle_policy(), break_when_any_done=False)  # [2, 45], several episodes
-        env.close()
+        td, norm, _ = _rollout(cfg, ckpt, distiller, reward_stages=not split)
         if split:
             stages = RewardStages(cfg, distiller, norm)
             td = torch.cat([stages(td[:, :20].clone()), stages(td[:, 20:].clone())], dim=1)  # two batches
@@ -86,17 +98,46 @@ def test_reward_stages_in_main_process_equal_the_in_env_stack(tmp_path):
     assert float(norms[1]["count"]) == 90
 
 
-@pytest.mark.parametrize("backend", ["local", "ray"])
-def test_multi_sync_batches_come_from_the_current_policy(tmp_path, backend):
+def test_effects_of_the_batch_in_main_process_equal_the_in_env_stages(tmp_path):
+    """collector.effects=batch (env side without the LLM stage and the grounder, EffectStages on each batch): the
+    same LLM effects, candidates and shaped rewards bit for bit as the in-env stages, the grounder's to float
+    rounding, across episode ends; the LLM counters count each root state once."""
+    from gapl.decision.pipeline import EffectStages, RewardStages
+    from gapl.transforms import GRO_EFFECTS_KEY, LLM_CANDIDATES_KEY, LLM_EFFECTS_KEY, LLM_VALID_KEY
+
+    ckpt, distiller, cfg = _setup(tmp_path)
+    batches, counters = [], []
+    for batch_mode in (False, True):
+        td, norm, ev = _rollout(cfg, ckpt, distiller, reward_stages=not batch_mode, effect_stages=not batch_mode)
+        if batch_mode:
+            assert LLM_EFFECTS_KEY not in td.keys(True) and GRO_EFFECTS_KEY not in td.keys(True)
+            effects, rewards = EffectStages(cfg, ckpt, ev), RewardStages(cfg, distiller, norm)
+            td = torch.cat([rewards(effects(td[:, :20].clone())), rewards(effects(td[:, 20:].clone()))], dim=1)
+        batches.append(td)
+        counters.append(ev.counters)
+    inline, batched = batches
+    assert bool(inline["next", "done"].any())
+    for key in ("observation", "action", LLM_EFFECTS_KEY, LLM_VALID_KEY, LLM_CANDIDATES_KEY, ("next", "reward"),
+                ("next", "episode_reward")):
+        assert torch.equal(inline[key], batched[key]), key
+    assert torch.allclose(inline[GRO_EFFECTS_KEY], batched[GRO_EFFECTS_KEY], rtol=0, atol=1e-5)
+    assert counters[1].steps == counters[1].calls == 90  # the 2 x 45 root states, each once
+    assert counters[0].steps > 90  # the in-env stage also evaluates every next state and each reset's
+
+
+@pytest.mark.parametrize("backend,effects", [("local", "step"), ("local", "auto"), ("ray", "auto")])
+def test_multi_sync_batches_come_from_the_current_policy(tmp_path, backend, effects):
     """Frames per batch as asked, [num_envs, T] batches, and the weights of the update before each batch;
-    ``backend=ray``: the same from two actors of TorchRL's RayCollector on an embedded Ray (stopped after)."""
+    ``backend=ray``: the same from two actors of TorchRL's RayCollector on an embedded Ray (stopped after).
+    ``effects``: the LLM stage in the workers (``step``, counters gathered from them) or on each batch here
+    (``auto`` = ``batch``)."""
     from gapl.decision.pipeline import CollectorConfig, TrainingCollection
     from gapl.decision.policy import make_actor_critic
     from gapl.decision.utility import Distiller, RunningNorm
     from gapl.llm.evaluator import LLMConfig, LLMEffectEvaluator
 
     ckpt = _grounder(tmp_path)
-    cfg = _cfg(kind="multi_sync", workers=2, backend=backend)
+    cfg = _cfg(kind="multi_sync", workers=2, backend=backend, effects=effects)
     from gapl.grounder.train import load_grounder
 
     g, _ = load_grounder(ckpt)
@@ -123,9 +164,13 @@ def test_multi_sync_batches_come_from_the_current_policy(tmp_path, backend):
     assert CollectorConfig("multi_sync", 2).workers_for(1) == 1 and CollectorConfig("multi_sync", 4).workers_for(6) == 3
     assert not bool((actions[0] == 3).all())  # the initial policy samples
     assert bool((actions[1] == 3).all()) and bool((actions[2] == 3).all())
-    # the workers' LLM counters reached the main evaluator: every state once (resets, steps)
+    assert col.effects == ("step" if effects == "step" else "batch")
     c = ev.counters
-    assert c.steps >= 2 + 48 and c.calls == c.cache_misses == c.steps and c.fallbacks == 0
+    if effects == "step":  # the workers' LLM counters reached the main evaluator: every state once (resets, steps)
+        assert c.steps >= 2 + 48
+    else:  # the batches' root states, evaluated here
+        assert c.steps == 48
+    assert c.calls == c.cache_misses == c.steps and c.fallbacks == 0
     if backend == "ray":
         import ray
 
@@ -186,9 +231,8 @@ def test_multi_sync_run_counts_frames_and_llm_states_and_writes_a_loadable_check
     history = json.loads((out / "history.json").read_text())
     assert summary["frames"] == 64 and [h["frames"] for h in history] == [32, 64]
     llm = summary["llm_train"]
-    episodes = sum(h["episodes"] for h in history)
-    # every evaluated state once: the 2 first resets, the 64 steps, one reset per finished episode
-    assert llm["steps"] == 2 + 64 + episodes
+    # collector.effects=auto is batch here: each batch's 32 root states once
+    assert llm["steps"] == 64
     assert llm["cache_hits"] + llm["cache_misses"] == llm["steps"] and llm["calls"] == llm["cache_misses"]
     assert llm["fallbacks"] == 0
     state = torch.load(out / "checkpoint.pt", weights_only=False)
@@ -228,7 +272,10 @@ BAD_COLLECTOR = [("collector.kind=async", "collector.kind='async'"),
                  ("collector.backend=ray collector.kind=single", "collector.kind='single' is local only"),
                  ("collector.address=auto", "needs collector.backend=ray"),
                  ("collector.backend=ray collector.address=nowhere", "collector.address='nowhere' is not a Ray address"),
-                 ("+collector.speed=1", "unknown key(s) ['speed']")]
+                 ("+collector.speed=1", "unknown key(s) ['speed']"),
+                 ("collector.effects=often", "collector.effects='often'"),
+                 ("collector.effects=batch collector.kind=single", "collector.kind=single runs the reward stages"),
+                 ("collector.effects=batch decision.mask_actions=true", "decision.mask_actions=true: the policy")]
 
 
 def test_bad_collector_config_fails_before_work_on_the_command_line(tmp_path):
