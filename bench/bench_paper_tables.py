@@ -3,12 +3,14 @@ embedded Ray's CPUs), same plan, and Ray's overhead per cell.
 
     python bench/bench_paper_tables.py [--frames 1024] [--frames-per-batch 256] [--num-envs 4]
         [--episodes 4] [--samples 200] [--vehicles 10] [--grounder-epochs 20] [--repeats 1] [--noop-tasks 8]
+        [--scenarios merge [highway ...]]
 
 Both runs use a fresh runs/artifacts/out directory each (nothing is reused) and the same plan:
-Table 1 on merge with GAPL, plain PPO, IDM/MOBIL and random, 1 seed; training with ``--num-envs``
+Table 1 on ``--scenarios`` (default: merge) with GAPL, plain PPO, IDM/MOBIL and random, 1 seed; training with ``--num-envs``
 envs, ``--frames`` frames, ``--samples`` warm-up samples of ``--vehicles`` vehicles, ``--episodes``
-evaluation episodes, and every evaluation scored for its shaped return. That is 1 artifact + 2
-training + 4 evaluation + 4 score cells. The order of the two configurations alternates over
+evaluation episodes, and every evaluation scored for its shaped return. That is, per scenario, 1 artifact
++ 2 training + 4 evaluation + 4 score cells (one scenario: a chain of artifact, GAPL training, evaluation and
+score cells that two workers cannot shorten; more scenarios give the workers independent chains). The order of the two configurations alternates over
 ``--repeats``. The printed ratio is what ``estimate.parallel_speedup``
 (:class:`gapl.experiments.plan.EstimateConfig`) assumes. Machine-dependent: the 2 cores here.
 
@@ -42,7 +44,7 @@ def run_plan(workers: int, root: Path, args) -> dict:
            f"{b}.eval_episodes={args.episodes}", f"{b}.eval_max_steps=null", f"{b}.warmup_samples={args.samples}",
            f"{b}.vehicles_count={args.vehicles}", f"{b}.grounder.max_epochs={args.grounder_epochs}",
            f"{b}.train_overrides={{}}", f"{b}.table1.methods=[gapl,ppo,idm_mobil,random]",
-           f"{b}.table1.scenarios=[merge]", f"{b}.table4.scenarios=[merge]"]
+           f"{b}.table1.scenarios=[{','.join(args.scenarios)}]", f"{b}.table4.scenarios=[{args.scenarios[0]}]"]
     t0 = time.perf_counter()
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -103,6 +105,8 @@ def main() -> None:
     ap.add_argument("--grounder-epochs", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--noop-tasks", type=int, default=8)
+    ap.add_argument("--scenarios", nargs="+", default=["merge"], choices=["highway", "merge", "roundabout", "intersection"],
+                    help="Table 1's scenarios (one artifact and two training cells each)")
     args = ap.parse_args()
     rows = []
     for r in range(args.repeats):

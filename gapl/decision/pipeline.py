@@ -302,6 +302,16 @@ class CollectorConfig:
             return self.effects
         return "step" if (self.kind == "single" or mask_actions) else "batch"
 
+    def processes(self, num_envs: int) -> int:
+        """The env worker processes a run of ``num_envs`` envs starts on its own machine: ``multi_sync`` its
+        :meth:`workers_for` processes, ``single`` a ``ParallelEnv`` of ``num_envs`` (0 for one env, stepped in
+        the main process), ``backend=ray`` 0 (its actors are Ray tasks that declare their own CPU)."""
+        if self.backend == "ray":
+            return 0
+        if self.kind == "multi_sync":
+            return self.workers_for(num_envs)
+        return num_envs if num_envs > 1 else 0
+
     def workers_for(self, num_envs: int) -> int:
         """The worker processes ``multi_sync`` starts for ``num_envs`` envs: the largest divisor of
         ``num_envs`` that is at most ``workers``."""

@@ -102,10 +102,19 @@ def _run_cell_locked(spec: dict[str, Any], out: Path) -> dict[str, Any]:
 
 def cell_cpus(cell: Cell, threads: int) -> int:
     """The CPUs a cell's Ray task declares: an artifact its warm-up worker processes
-    (``warmup.workers``), a training run its torch threads, an evaluation or a score one."""
+    (``warmup.workers``), a training run its torch threads or its env worker processes, whichever is more
+    (:meth:`gapl.decision.pipeline.CollectorConfig.processes`: ``collector.kind=multi_sync`` with 4 envs
+    steps them in 2 processes while the main process waits, and updates while they wait), an evaluation or
+    a score one."""
     if cell.kind == "artifact":
         return max(1, int(cell.config["warmup"]["workers"]))
-    return threads if cell.kind == "train" else 1
+    if cell.kind != "train":
+        return 1
+    from gapl.config import from_mapping
+    from gapl.decision.pipeline import CollectorConfig
+
+    collector = from_mapping(CollectorConfig, cell.config["collector"], "collector")
+    return max(threads, collector.processes(int(cell.config["ppo"]["num_envs"])))
 
 
 def cell_threads(workers: int) -> int:

@@ -152,6 +152,23 @@ CONFIG_ERRORS = [
 ]
 
 
+@pytest.mark.parametrize("changes,train_cpus", [
+    ({"num_envs": 4}, 2),  # multi_sync: 2 env worker processes
+    ({"num_envs": 1}, 1),  # one env worker process; the main process waits while it steps
+    ({"num_envs": 4, "train_overrides": {"collector": {"kind": "single"}}}, 4),  # ParallelEnv(4): 4 env processes
+    ({"num_envs": 1, "train_overrides": {"collector": {"kind": "single"}}}, 1),  # in the main process
+])
+def test_a_cell_declares_the_cpus_its_processes_use(tmp_path, changes, train_cpus):
+    """A training cell's Ray task holds as many CPUs as its env worker processes (two runs of 2 worker
+    processes each are not put side by side on a 2-core machine), an artifact its 2 warm-up workers, the
+    others one."""
+    cfg = config(tmp_path, frames_per_batch=64, **changes)
+    cfg["tables"], cfg["workers"] = ["table1"], 2
+    cells, _ = plan.make_plan(plan.validate(cfg))
+    got = {(c.kind, runner.cell_cpus(c, runner.cell_threads(2))) for c in cells.values()}
+    assert got == {("artifact", 2), ("train", train_cpus), ("eval", 1), ("score", 1)}
+
+
 def test_config_errors_before_any_work_on_the_command_line(tmp_path):
     override, match = CONFIG_ERRORS[0]
     res = subprocess.run(cli(tmp_path, override), cwd=ROOT, capture_output=True, text=True, timeout=120)
