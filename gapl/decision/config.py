@@ -283,18 +283,18 @@ def check_curve(cfg: TrainRunConfig) -> None:
 
 
 def check_collector(cfg: TrainRunConfig) -> None:
-    """LLM budget caps need ``collector.kind=single`` (the budget is kept in the main process);
-    ``collector.effects`` fits ``collector.kind`` and ``decision.mask_actions``."""
-    cfg.collector.effects_mode(cfg.decision.mask_actions and cfg.preset_spec.uses_llm)
+    """``collector.effects`` fits ``collector.kind`` and ``decision.mask_actions``; LLM budget caps need the LLM
+    calls in the main process, where the run's budget is kept: ``collector.kind=single``, or ``multi_sync`` with
+    ``collector.effects`` resolved to ``batch``."""
+    effects = cfg.collector.effects_mode(cfg.decision.mask_actions and cfg.preset_spec.uses_llm)
     llm = cfg.llm
     caps = [k for k in ("max_calls", "max_cost_usd") if getattr(llm, k) is not None]
-    if cfg.collector.kind == "multi_sync" and cfg.preset_spec.uses_llm and caps:
-        raise ConfigError(f"llm.{caps[0]}={getattr(llm, caps[0])!r} needs collector.kind=single: with "
-                          "collector.kind=multi_sync the run's budget is not enforced; allowed: "
-                          "collector.kind=single with a cap, or no cap (null)")
-    if caps and cfg.collector.kind != "single":
-        raise ConfigError("llm.max_calls / llm.max_cost_usd need collector.kind=single (the LLM budget is kept in "
-                          "the main process; worker processes would each have their own)")
+    if caps and cfg.collector.kind == "multi_sync" and effects == "step":
+        raise ConfigError(f"llm.{caps[0]}={getattr(llm, caps[0])!r} needs the LLM calls in the main process, where the "
+                          "run's budget is kept; with collector.kind=multi_sync and collector.effects=step (or "
+                          "decision.mask_actions=true) they happen in the worker processes, each with its own budget; "
+                          "allowed: collector.kind=single, or collector.effects=batch/auto without "
+                          "decision.mask_actions, or no cap (null)")
 
 
 def register_schema() -> None:

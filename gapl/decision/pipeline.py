@@ -249,10 +249,10 @@ class CollectorConfig:
     while no env steps, the next batch starts from the updated weights."""
 
     kind: str = option("multi_sync", "multi_sync: TorchRL MultiSyncCollector, `workers` processes each stepping "
-                       "num_envs/workers envs (a SerialEnv) with the env-side stages (LLM, grounder, frame stack) and "
-                       "a policy copy synced every batch, distiller + shaped reward in the main process (fastest "
-                       "here, docs/benchmarks.md) | single: one Collector over ParallelEnv(num_envs), the whole stack "
-                       "in the main process (needed for llm.max_calls / llm.max_cost_usd)", choices=COLLECTOR_KINDS)
+                       "num_envs/workers envs (a SerialEnv) with the frame stack (and the LLM stage and grounder with "
+                       "effects=step) and a policy copy synced every batch, distiller + shaped reward in the main "
+                       "process (fastest here, docs/benchmarks.md) | single: one Collector over ParallelEnv(num_envs), "
+                       "the whole stack in the main process", choices=COLLECTOR_KINDS)
     workers: int = option(2, "most worker processes (multi_sync) or Ray actors (backend=ray): the largest divisor "
                           "of ppo.num_envs up to it (each worker steps the same number of envs); unused by single",
                           min=1, max=64)

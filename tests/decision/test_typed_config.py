@@ -123,7 +123,10 @@ def test_typed_config_runs_the_same_checks_as_the_dict():
                        ({"ppo": {"d_model": 18}}, "must be a multiple of 4"),
                        ({"decision": {"w_llm": 0.5}}, "sum to 1"),
                        ({"eval": {"every_frames": 100}}, "every_frames"),
-                       ({"llm": {"max_calls": 3}}, "llm.max_calls=3 needs collector.kind=single"),
+                       ({"llm": {"max_calls": 3}, "collector": {"effects": "step"}},
+                        "llm.max_calls=3 needs the LLM calls in the main process"),
+                       ({"llm": {"max_cost_usd": 1.0}, "decision": {"mask_actions": True}},
+                        "llm.max_cost_usd=1.0 needs the LLM calls in the main process"),
                        ({"warmup": {"horizon": 0}}, r"horizon=0 is out of range"),
                        ({"grounder": {"lr": 0}}, r"lr=0.0 is out of range")):
         with pytest.raises(ConfigError, match=match):

@@ -95,14 +95,17 @@ def test_bad_budget_values_name_the_field(kw, match):
         LLMConfig(**kw)
 
 
-def test_main_job_stops_at_the_call_cap_with_a_resumable_checkpoint(tmp_path, fake_key):
+@pytest.mark.parametrize("collector", ["collector.kind=single", "collector.kind=multi_sync"])
+def test_main_job_stops_at_the_call_cap_with_a_resumable_checkpoint(tmp_path, fake_key, collector):
+    """The budget lives in the main process: ``single`` evaluates every state there, ``multi_sync`` (with
+    ``collector.effects=auto``, i.e. ``batch``) each collected batch's states."""
     from test_gapl_ppo import tiny
 
     cap = 40
     with FakeOpenAI() as srv:
         args = tiny(tmp_path, "preset=wo_sim", "ppo.total_frames=256", "checkpoint_every=100", "eval.episodes=0",
                     "llm.model=openai/fake-model", f"llm.api_base={srv.api_base}", "llm.n_samples=1",
-                    "llm.num_retries=0", f"llm.max_calls={cap}", "collector.kind=single")  # the budget lives in the main process
+                    "llm.num_retries=0", f"llm.max_calls={cap}", collector)
         res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600, env=dict(os.environ))
         n_requests = len(srv.requests)
     assert res.returncode == 2, res.stderr[-3000:]
