@@ -2,8 +2,9 @@
 
 ``tests/decision/test_golden_run.py`` compares them with ``tests/data/golden_run.json``: the same seeds must
 give the same warm-up data, grounder weights, first PPO batches and final actor. The run uses
-``collector.kind=single`` and ``OMP_NUM_THREADS=1``: with ``multi_sync`` the first batch is identical run to
-run but later ones depend on which worker delivers first.
+``collector.kind=single`` and ``OMP_NUM_THREADS=1``: one process holds every generator. (``multi_sync`` runs
+are reproducible too, since its workers seed their generators from their env seeds:
+``tests/experiments/test_learning_curves.py``.)
 
 Two kinds of fingerprint. The warm-up data is simulated in Python and numpy and is hashed (bit for bit on
 every machine). What torch trains (grounder, actor, PPO loss module, distiller) is summarised per tensor by

@@ -439,18 +439,31 @@ class _WorkerEnv:
     ``multi_sync`` passes ``counters``: the evaluator writes its counters into row ``row`` of that
     float64 memmap after every ``evaluate``, without a flush (the main process reads the file between
     batches, when workers are idle); a Ray actor's counters are read from its env instead (``counters=None``:
-    :meth:`TrainingCollection._gather_counters`)."""
+    :meth:`TrainingCollection._gather_counters`).
+
+    With a ``seed``, a call in another process than the one that built the factory (the worker) also seeds
+    that process's torch, numpy and ``random`` generators from it: the worker's policy copy samples the
+    actions there, and a fresh process's torch generator starts from a random seed, so without this two runs
+    of one config collected different batches."""
 
     def __init__(self, cfg, grounder_checkpoint, num_envs: int, seed: int | None,
                  counters: str | None, row: int, n_rows: int, llm: bool, effect_stages: bool = True):
         self.cfg, self.grounder_checkpoint, self.num_envs, self.seed = cfg, grounder_checkpoint, num_envs, seed
         self.counters, self.row, self.n_rows, self.llm = counters, row, n_rows, llm
         self.effect_stages = effect_stages
+        self._builder_pid = os.getpid()
 
     def __call__(self):
         import dataclasses
+        import random
 
         import numpy as np
+        import torch
+
+        if self.seed is not None and os.getpid() != self._builder_pid:
+            torch.manual_seed(self.seed)
+            np.random.seed(self.seed % 2**32)
+            random.seed(self.seed)
 
         evaluator = None
         if self.llm:

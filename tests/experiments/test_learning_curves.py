@@ -88,6 +88,26 @@ def test_curve_rows_at_the_requested_frames_and_the_same_policy_as_without(stage
     assert res.returncode == 2 and "eval.every_frames: 16 -> 8" in res.stderr
 
 
+def test_multi_sync_runs_are_reproducible_and_curve_points_do_not_change_them(stages, tmp_path):
+    """With the default ``collector.kind=multi_sync`` the worker processes sample the actions; each seeds its
+    generators from its env seed, so two runs of one config (one of them with curve points) collect the same
+    batches and train the same weights. Before, a fresh worker's torch generator started from a random seed."""
+    multi = ("collector.kind=multi_sync", "collector.workers=2", "ppo.num_envs=2", "ppo.total_frames=32")
+    with_curve, without = tmp_path / "curve", tmp_path / "plain"
+    run(tiny(stages, with_curve, *multi, "eval.every_frames=16"))
+    run(tiny(stages, without, *multi))
+    a = torch.load(with_curve / "checkpoint.pt", weights_only=False)
+    b = torch.load(without / "checkpoint.pt", weights_only=False)
+    assert [r["frames"] for r in a["curve"]] == [0, 16, 32]
+    assert [h["frames"] for h in a["history"]] == [8, 16, 24, 32]
+    # the batches: every logged number of each batch (episode returns, crashes, action shares, losses)
+    drop = {"frames_per_s"}
+    assert [{k: v for k, v in h.items() if k not in drop} for h in a["history"]] == \
+        [{k: v for k, v in h.items() if k not in drop} for h in b["history"]]
+    for key in ("actor", "distiller"):
+        assert all(torch.equal(a[key][k], b[key][k]) for k in a[key]), key
+
+
 def test_killed_run_resumes_to_the_same_curve_points(stages, tmp_path):
     args = ("preset=wo_distiller", "ppo.total_frames=48", f"eval.every_frames={FPB}")
     reference = tmp_path / "ref"
