@@ -20,6 +20,10 @@ and stop, the worker processes' start and imports (gapl, torch; a worker runs up
 ``gapl.experiments.runner.CELLS_PER_WORKER`` cells), scheduling; (b) Ray alone: ``--noop-tasks``
 chained no-op tasks on an embedded Ray, per task, with the cells' options (``max_calls=CELLS_PER_WORKER``,
 the cells' ``runtime_env``) and with ``max_calls=1`` (a fresh worker process per task).
+
+Busy cores: the machine's mean number of busy CPUs over each run (``/proc/stat``, all processes, Linux only;
+other jobs on the machine count too). ``workers=1``'s figure bounds the speed-up a second worker can give:
+at most ``cores / busy`` (training cells with ``multi_sync`` envs already run processes on both cores).
 """
 
 from __future__ import annotations
@@ -35,6 +39,25 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def cpu_times() -> tuple[float, float] | None:
+    """(busy, total) jiffies of all CPUs from ``/proc/stat``, or None where there is none."""
+    try:
+        fields = [float(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    except (OSError, ValueError, IndexError):
+        return None
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0.0)  # idle + iowait
+    return sum(fields) - idle, sum(fields)
+
+
+def busy_cores(start: tuple[float, float] | None, end: tuple[float, float] | None) -> float:
+    """Mean busy CPUs between two :func:`cpu_times` readings (NaN without ``/proc/stat``)."""
+    import os
+
+    if start is None or end is None or end[1] <= start[1]:
+        return float("nan")
+    return (end[0] - start[0]) / (end[1] - start[1]) * (os.cpu_count() or 1)
+
+
 def run_plan(workers: int, root: Path, args) -> dict:
     b = "budgets.tiny"
     cmd = [sys.executable, str(ROOT / "recipes" / "paper_tables.py"), "budget=tiny", "tables=[table1]",
@@ -45,9 +68,9 @@ def run_plan(workers: int, root: Path, args) -> dict:
            f"{b}.vehicles_count={args.vehicles}", f"{b}.grounder.max_epochs={args.grounder_epochs}",
            f"{b}.train_overrides={{}}", f"{b}.table1.methods=[gapl,ppo,idm_mobil,random]",
            f"{b}.table1.scenarios=[{','.join(args.scenarios)}]", f"{b}.table4.scenarios=[{args.scenarios[0]}]"]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_times()
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
+    wall, busy = time.perf_counter() - t0, busy_cores(c0, cpu_times())
     if res.returncode != 0:
         raise SystemExit(f"workers={workers} failed:\n{res.stdout[-2000:]}\n{res.stderr[-3000:]}")
     results = json.loads((root / "out" / "results.json").read_text())
@@ -57,7 +80,7 @@ def run_plan(workers: int, root: Path, args) -> dict:
     for rec in cells.values():
         by_kind[rec["kind"]] = by_kind.get(rec["kind"], 0.0) + rec["wall_s"]
     return {"wall_s": wall, "execute_s": results["run"].get("execute_wall_s", 0.0), "cells": len(cells),
-            "cell_s": sum(by_kind.values()), "by_kind": by_kind}
+            "cell_s": sum(by_kind.values()), "by_kind": by_kind, "busy_cores": busy}
 
 
 def noop(*_needed):
@@ -114,20 +137,26 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as d:
                 m = run_plan(workers, Path(d), args)
             rows.append((workers, m))
-            print(f"workers={workers}: {m['wall_s']:.0f} s wall ({m['execute_s']:.0f} s running cells), {m['cells']} "
+            print(f"workers={workers}: {m['wall_s']:.0f} s wall ({m['execute_s']:.0f} s running cells), "
+                  f"{m['busy_cores']:.2f} busy cores, {m['cells']} "
                   f"cells, {m['cell_s']:.0f} s of cell time "
                   f"({', '.join(f'{k} {v:.0f} s' for k, v in sorted(m['by_kind'].items()))})", flush=True)
     best = {w: min((m for ww, m in rows if ww == w), key=lambda m: m["wall_s"]) for w in (1, 2)}
     print()
-    print("| workers | wall [s] (best of repeats) | running cells [s] | cells | sum of cell wall times [s] |")
-    print("|---:|---:|---:|---:|---:|")
+    import os
+
+    print("| workers | wall [s] (best of repeats) | running cells [s] | busy cores | cells | sum of cell wall times [s] |")
+    print("|---:|---:|---:|---:|---:|---:|")
     for w in (1, 2):
         m = best[w]
-        print(f"| {w} | {m['wall_s']:.0f} | {m['execute_s']:.0f} | {m['cells']} | {m['cell_s']:.0f} |")
+        print(f"| {w} | {m['wall_s']:.0f} | {m['execute_s']:.0f} | {m['busy_cores']:.2f} | {m['cells']} | "
+              f"{m['cell_s']:.0f} |")
     print(f"\nspeed-up of workers=2 over workers=1 (wall, same plan, same run): "
           f"{best[1]['wall_s'] / best[2]['wall_s']:.2f}x (running cells only: "
           f"{best[1]['execute_s'] / best[2]['execute_s']:.2f}x)")
     one = best[1]
+    print(f"bound on that speed-up from workers=1's busy cores: {(os.cpu_count() or 1) / one['busy_cores']:.2f}x "
+          f"({os.cpu_count()} cores)")
     print(f"overhead per cell, workers=1 (running cells - sum of cell times) / cells: "
           f"{(one['execute_s'] - one['cell_s']) / one['cells']:.2f} s")
     ov = ray_task_overhead(args.noop_tasks)
