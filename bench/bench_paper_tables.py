@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -51,8 +52,6 @@ def cpu_times() -> tuple[float, float] | None:
 
 def busy_cores(start: tuple[float, float] | None, end: tuple[float, float] | None) -> float:
     """Mean busy CPUs between two :func:`cpu_times` readings (NaN without ``/proc/stat``)."""
-    import os
-
     if start is None or end is None or end[1] <= start[1]:
         return float("nan")
     return (end[0] - start[0]) / (end[1] - start[1]) * (os.cpu_count() or 1)
@@ -90,8 +89,6 @@ def noop(*_needed):
 def ray_task_overhead(n: int) -> dict:
     """Seconds per chained no-op task with the cells' ``max_calls`` and with a fresh worker process per
     task, and Ray's start and stop."""
-    import os
-
     import ray
 
     from gapl.experiments.runner import CELLS_PER_WORKER
@@ -143,8 +140,6 @@ def main() -> None:
                   f"({', '.join(f'{k} {v:.0f} s' for k, v in sorted(m['by_kind'].items()))})", flush=True)
     best = {w: min((m for ww, m in rows if ww == w), key=lambda m: m["wall_s"]) for w in (1, 2)}
     print()
-    import os
-
     print("| workers | wall [s] (best of repeats) | running cells [s] | busy cores | cells | sum of cell wall times [s] |")
     print("|---:|---:|---:|---:|---:|---:|")
     for w in (1, 2):

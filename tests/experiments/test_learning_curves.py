@@ -91,7 +91,7 @@ def test_curve_rows_at_the_requested_frames_and_the_same_policy_as_without(stage
 def test_multi_sync_runs_are_reproducible_and_curve_points_do_not_change_them(stages, tmp_path):
     """With the default ``collector.kind=multi_sync`` the worker processes sample the actions; each seeds its
     generators from its env seed, so two runs of one config (one of them with curve points) collect the same
-    batches and train the same weights. Before, a fresh worker's torch generator started from a random seed."""
+    batches and train the same weights (a fresh process's torch generator starts from a random seed)."""
     multi = ("collector.kind=multi_sync", "collector.workers=2", "ppo.num_envs=2", "ppo.total_frames=32")
     with_curve, without = tmp_path / "curve", tmp_path / "plain"
     run(tiny(stages, with_curve, *multi, "eval.every_frames=16"))
