@@ -443,8 +443,9 @@ class _WorkerEnv:
 
     With a ``seed``, a call in another process than the one that built the factory (the worker) also seeds
     that process's torch, numpy and ``random`` generators from it: the worker's policy copy samples the
-    actions there, and a fresh process's torch generator starts from a random seed, so without this two runs
-    of one config collected different batches."""
+    actions there, and a fresh process's torch generator starts from a random seed, so without it two runs of
+    one config would collect different batches. (TorchRL's ``MultiSyncCollector.set_seed`` seeds the workers'
+    generators too, but also re-seeds their envs with its own scheme, which would replace the env seeds here.)"""
 
     def __init__(self, cfg, grounder_checkpoint, num_envs: int, seed: int | None,
                  counters: str | None, row: int, n_rows: int, llm: bool, effect_stages: bool = True):
