@@ -41,7 +41,7 @@ advice enters) when one is given, else mean and std of the truth set's own effec
 (state, action) pairs. The same statistics score the truth and every source of a report.
 
 **Metrics** (:func:`score_source`), overall and per behaviour policy: argmax-psi agreement with the
-truth; mean regret ``psi_truth(best) - psi_truth(chosen)`` next to that of a uniformly random
+truth (the chosen action is one of the truth's psi-best, ties included); mean regret ``psi_truth(best) - psi_truth(chosen)`` next to that of a uniformly random
 choice and of the best constant action (the one action with the highest mean truth psi on the
 scored states); mean per-state Spearman correlation of the 5 psi values; per-effect MAE and R²
 over (state, action) pairs; crash Brier score ``mean (p - q)^2`` and expected calibration error
@@ -546,17 +546,24 @@ def _ranks(x: np.ndarray) -> np.ndarray:
     return rankdata(x, axis=-1, method="average")
 
 
+TIE_ATOL = 1e-6
+"""psi units: truth actions this close to a state's best psi are tied for best (identical rollouts give equal psi)."""
+
+
 def decision_metrics(pred_psi: np.ndarray, true_psi: np.ndarray) -> dict[str, Any]:
     """Agreement, regret (with random and constant-action baselines) and Spearman of ``[S, 5]`` psi tables.
 
-    The chosen action is ``argmax pred_psi`` (ties: the lowest index); the truth's best is
-    ``argmax true_psi``. Spearman is the mean over states where both rows vary
-    (``spearman_states`` counts them)."""
+    The chosen action is ``argmax pred_psi`` (ties: the lowest index). A choice **agrees** when it is psi-best in
+    the truth: within :data:`TIE_ATOL` of the row's maximum, so where the truth ties several actions (a lane change
+    that cannot happen, e.g. LANE_LEFT on the leftmost lane, is the same rollouts as IDLE) each of them agrees.
+    ``best_share`` counts the truth's ``argmax`` (ties: the lowest index). Spearman is the mean over states where
+    both rows vary (``spearman_states`` counts them)."""
     pred_psi, true_psi = np.asarray(pred_psi, dtype=np.float64), np.asarray(true_psi, dtype=np.float64)
     s = true_psi.shape[0]
     chosen, best = pred_psi.argmax(1), true_psi.argmax(1)
     top = true_psi.max(1)
     regret = top - true_psi[np.arange(s), chosen]
+    is_best = top[:, None] - true_psi <= TIE_ATOL  # [S, 5]: the truth's psi-best actions, ties included
     per_action = (top[:, None] - true_psi).mean(0)  # mean regret of always choosing a
     const = int(per_action.argmin())
     rp, rt = _ranks(pred_psi), _ranks(true_psi)
@@ -566,12 +573,12 @@ def decision_metrics(pred_psi: np.ndarray, true_psi: np.ndarray) -> dict[str, An
     rho = (rp * rt).sum(1)[ok] / den[ok]
     return {
         "states": int(s),
-        "agreement": float((chosen == best).mean()),
+        "agreement": float(is_best[np.arange(s), chosen].mean()),
         "regret": float(regret.mean()),
         "regret_random": float((top[:, None] - true_psi).mean()),
         "regret_constant": float(per_action[const]),
         "constant_action": ACTION_NAMES[const],
-        "agreement_constant": float((best == const).mean()),
+        "agreement_constant": float(is_best[:, const].mean()),
         "spearman": float(rho.mean()) if ok.any() else math.nan,
         "spearman_states": int(ok.sum()),
         "chosen_share": {ACTION_NAMES[a]: float((chosen == a).mean()) for a in range(N_ACTIONS)},

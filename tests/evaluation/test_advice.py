@@ -60,6 +60,24 @@ def test_decision_metrics_known_answers():
         [-0.3, -0.55, 1.95, -0.55, -0.55])
 
 
+def test_agreement_counts_every_action_tied_for_best_in_the_truth():
+    # state 0: LANE_LEFT and IDLE tie (a lane change that cannot happen); state 1: no tie; state 2: three-way tie
+    truth = np.array([[3, 3, 1, 0, 2], [0, 1, 2, 3, 4], [5, 0, 5, 5, 1]], float)
+    pred = np.array([[0, 9, 0, 0, 0], [0, 0, 0, 9, 0], [0, 0, 0, 9, 0]], float)  # IDLE, FASTER, FASTER
+    m = advice.decision_metrics(pred, truth)
+    assert m["agreement"] == pytest.approx(2 / 3)  # states 0 and 2 agree through the tie; state 1 does not
+    assert m["regret"] == pytest.approx((0 + 1 + 0) / 3)  # agreement and zero regret go together
+    # best_share keeps the truth's argmax (ties: the lowest index)
+    assert m["best_share"]["LANE_LEFT"] == pytest.approx(2 / 3) and m["best_share"]["SLOWER"] == pytest.approx(1 / 3)
+    # the constant action is scored the same way: always FASTER (regret 3, 1, 0 -> 4/3; LANE_LEFT 0, 4, 0 -> 4/3,
+    # the lowest index wins the tie) -> LANE_LEFT, psi-best in states 0 and 2
+    assert m["constant_action"] == "LANE_LEFT" and m["agreement_constant"] == pytest.approx(2 / 3)
+    # a gap just above the tolerance is not a tie
+    near = truth.copy()
+    near[0, 1] -= 10 * advice.TIE_ATOL
+    assert advice.decision_metrics(pred, near)["agreement"] == pytest.approx(1 / 3)
+
+
 def test_psi_crash_term_changes_the_best_action():
     eff = table([[0, 2, 0, 5, 0]])
     eff[0, 3, 1] = 0.5  # FASTER: highest reward but crash probability 0.5 -> psi 5 - 20 * 0.5 = -5
