@@ -576,6 +576,7 @@ def decision_metrics(pred_psi: np.ndarray, true_psi: np.ndarray) -> dict[str, An
         "agreement": float(is_best[np.arange(s), chosen].mean()),
         "regret": float(regret.mean()),
         "regret_random": float((top[:, None] - true_psi).mean()),
+        "agreement_random": float(is_best.mean()),  # a uniformly random action is psi-best with this probability
         "regret_constant": float(per_action[const]),
         "constant_action": ACTION_NAMES[const],
         "agreement_constant": float(is_best[:, const].mean()),
@@ -766,7 +767,7 @@ def render_section(report: dict[str, Any]) -> str:
         lines.append(f"| {label} | {_pct(o['agreement'])} | {_f(o['regret'])} | {_f(o['spearman'])} | "
                      f"{_f(o['crash']['brier'])} | {_f(o['crash']['ece'])} | {_pct(o.get('valid', 1.0))} |")
     base = next(iter(sources.values()))["overall"]
-    lines += [f"| uniform random choice | 20.0 % | {_f(base['regret_random'])} | — | — | — | — |",
+    lines += [f"| uniform random choice | {_pct(base['agreement_random'])} | {_f(base['regret_random'])} | — | — | — | — |",
               f"| best constant action ({base['constant_action']}) | {_pct(base['agreement_constant'])} | "
               f"{_f(base['regret_constant'])} | — | — | — | — |", ""]
     lines += ["Argmax-psi agreement / mean regret by behaviour policy (regret baselines: random, best constant):", "",

@@ -227,6 +227,7 @@ def format_summary(report: dict) -> str:
         lines.append(f"  {label:<40} agreement {100 * o['agreement']:5.1f} %  regret {o['regret']:.3f}  "
                      f"Spearman {o['spearman']:.3f}  crash ECE {o['crash']['ece']:.3f}")
     o = next(iter(report["sources"].values()))["overall"]
-    lines.append(f"  {'uniform random':<40} regret {o['regret_random']:.3f}; best constant ({o['constant_action']}) "
+    lines.append(f"  {'uniform random':<40} agreement {100 * o['agreement_random']:5.1f} %  regret {o['regret_random']:.3f}; "
+                 f"best constant ({o['constant_action']}) "
                  f"agreement {100 * o['agreement_constant']:.1f} %  regret {o['regret_constant']:.3f}")
     return "\n".join(lines)

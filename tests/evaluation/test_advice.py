@@ -50,6 +50,7 @@ def test_decision_metrics_known_answers():
     # mean regret of always a: 3.5, 3.75, 1.25, 3.75, 3.75 -> LANE_RIGHT
     assert m["constant_action"] == "LANE_RIGHT" and m["regret_constant"] == pytest.approx(1.25)
     assert m["agreement_constant"] == 0.25
+    assert m["agreement_random"] == pytest.approx(0.2)  # no ties: one best action of 5
     # Spearman: +1, -1, undefined (constant prediction), -0.25 (one pair swapped among ties)
     assert m["spearman_states"] == 3 and m["spearman"] == pytest.approx((1 - 1 - 0.25) / 3)
     assert m["best_share"] == {"LANE_LEFT": 0.5, "IDLE": 0.0, "LANE_RIGHT": 0.25, "FASTER": 0.0, "SLOWER": 0.25}
@@ -66,6 +67,7 @@ def test_agreement_counts_every_action_tied_for_best_in_the_truth():
     pred = np.array([[0, 9, 0, 0, 0], [0, 0, 0, 9, 0], [0, 0, 0, 9, 0]], float)  # IDLE, FASTER, FASTER
     m = advice.decision_metrics(pred, truth)
     assert m["agreement"] == pytest.approx(2 / 3)  # states 0 and 2 agree through the tie; state 1 does not
+    assert m["agreement_random"] == pytest.approx((2 / 5 + 1 / 5 + 3 / 5) / 3)  # a random action hits a tied best
     assert m["regret"] == pytest.approx((0 + 1 + 0) / 3)  # agreement and zero regret go together
     # best_share keeps the truth's argmax (ties: the lowest index)
     assert m["best_share"]["LANE_LEFT"] == pytest.approx(2 / 3) and m["best_share"]["SLOWER"] == pytest.approx(1 / 3)
