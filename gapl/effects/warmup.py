@@ -95,7 +95,14 @@ WARMUP_BEHAVIOURS = ("random", "mixed")
 (even episodes random, odd episodes highway-env's IDM/MOBIL driver with ``epsilon`` random actions:
 the states an ordinary, moving driver visits, which a random policy rarely reaches)."""
 
-_PAPER_READING = {"behaviour": "random", "epsilon": 0.2, "common_seeds": False, "continuation": "repeat"}
+WARMUP_DRIVERS = ("idm_mobil", "greedy")
+"""Who drives the odd episodes of ``behaviour=mixed``: ``idm_mobil`` (highway-env's IDM/MOBIL driver) or ``greedy``
+(:class:`gapl.evaluation.planners.GreedyPlanner` over the grounder ``driver_grounder``: the states that grounder's
+advice leads a car into, e.g. waiting before a junction, which neither a random nor an IDM/MOBIL driver reaches;
+one round of data aggregation when the next grounder is trained on them)."""
+
+_PAPER_READING = {"behaviour": "random", "epsilon": 0.2, "common_seeds": False, "continuation": "repeat",
+                  "driver": "idm_mobil", "driver_grounder": None}
 """Options beyond the paper's warm-up recipe, at the values that reproduce it: left out of a
 dataset's identity there, so a ``meta.json`` without these fields matches the paper-reading config."""
 
@@ -137,7 +144,12 @@ class WarmupConfig:
     max_episode_steps: int = option(200, "cap on decision steps per warm-up episode", min=1)
     behaviour: str = option("random", "random (the paper: uniform random actions) | mixed (every other episode "
                             "IDM/MOBIL with epsilon random actions)", choices=WARMUP_BEHAVIOURS)
-    epsilon: float = option(0.2, "behaviour=mixed: random-action chance in the IDM/MOBIL episodes", min=0.0, max=1.0)
+    epsilon: float = option(0.2, "behaviour=mixed: random-action chance in the driven (odd) episodes", min=0.0,
+                            max=1.0)
+    driver: str = option("idm_mobil", "behaviour=mixed: who drives the odd episodes: idm_mobil (highway-env's "
+                         "IDM/MOBIL) | greedy (argmax psi of driver_grounder's effects)", choices=WARMUP_DRIVERS)
+    driver_grounder: str | None = option(None, "driver=greedy: the grounder.pt whose advice drives (same "
+                                            "scenario and vehicles_count)")
     common_seeds: bool = option(False, "true: the 5 actions of a state share their rollouts' perturbation seeds "
                                 "(RolloutConfig)")
     continuation: str = option("repeat", "after a rollout's first step: repeat the action (the paper) | idm_mobil "
@@ -152,6 +164,16 @@ class WarmupConfig:
         if not isinstance(self.env, dict):
             raise ConfigError(f"env={self.env!r} must be a mapping of scenario knobs {list(_ENV_KNOBS)}")
         check_keys("env", self.env, _ENV_KNOBS + ("grid",))
+        if self.driver == "greedy" and self.behaviour != "mixed":
+            raise ConfigError(f"driver=greedy needs behaviour=mixed (got behaviour={self.behaviour!r}; allowed: "
+                              f"{list(WARMUP_BEHAVIOURS)})")
+        if self.driver == "greedy":
+            if not self.driver_grounder:
+                raise ConfigError("driver=greedy needs driver_grounder=<a grounder.pt> (recipes/train_grounder.py)")
+            if not Path(self.driver_grounder).is_file():
+                raise ConfigError(f"driver_grounder={self.driver_grounder!r}: no such file")
+        elif self.driver_grounder is not None:
+            raise ConfigError(f"driver_grounder is used by driver=greedy only (got driver={self.driver!r})")
         self.rollout_config()  # validates horizon, num_rollouts, gamma, speed_jitter
         self.env_kwargs()  # validates the scenario knobs
         grid = self.env_grid()
@@ -201,14 +223,43 @@ class WarmupConfig:
         for k in ("samples", "workers", "out"):
             d.pop(k)
         d["env"] = {k: v for k, v in d["env"].items() if k != "fast_sim"}  # bit-identical either way
+        if d["driver_grounder"] is not None:  # the data depend on the file's content, not its path
+            d["driver_grounder"] = _file_sha256(d["driver_grounder"])
         for k, paper in _PAPER_READING.items():  # at the paper's reading the data do not depend on them
             if d[k] == paper or (k == "epsilon" and d["behaviour"] == "random"):
                 d.pop(k)
         return d
 
 
+def _file_sha256(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return "sha256:" + h.hexdigest()
+
+
 # ---------------------------------------------------------------- worker side
 _ENV_CACHE: dict[str, Any] = {}
+_DRIVER_CACHE: dict[str, Any] = {}
+
+
+def _driver(cfg: WarmupConfig, episode: int):
+    """The planner that drives episode ``episode`` (``None``: uniform random actions)."""
+    if cfg.behaviour != "mixed" or episode % 2 == 0:
+        return None
+    from gapl.evaluation.planners import IDMMobilPlanner, make_planner
+
+    if cfg.driver == "idm_mobil":
+        return IDMMobilPlanner()
+    key = str(cfg.driver_grounder)
+    if key not in _DRIVER_CACHE:  # one grounder per worker process, on one torch thread (the rollouts are the work)
+        import torch
+
+        torch.set_num_threads(1)
+        _DRIVER_CACHE[key] = make_planner("greedy", scenario=cfg.scenario, vehicles_count=cfg.vehicles_count,
+                                          env_knobs=cfg.env_kwargs(), grounder=cfg.driver_grounder)
+    return _DRIVER_CACHE[key]
 
 
 def _episode_seeds(seed: int, episode: int) -> tuple[int, np.random.Generator, np.random.SeedSequence]:
@@ -228,11 +279,7 @@ def run_episode(cfg: WarmupConfig, episode: int) -> tuple[int, int]:
     env = _ENV_CACHE[key]
     reset_seed, action_rng, rollout_ss = _episode_seeds(cfg.seed, episode)
     obs, _ = env.reset(seed=reset_seed)
-    driver = None  # None: uniform random actions
-    if cfg.behaviour == "mixed" and episode % 2 == 1:
-        from gapl.evaluation.planners import IDMMobilPlanner
-
-        driver = IDMMobilPlanner()
+    driver = _driver(cfg, episode)  # None: uniform random actions
     rcfg = cfg.rollout_config()
     observations, effects, stds = [], [], []
     step_seeds = rollout_ss.spawn(cfg.max_episode_steps)
@@ -360,6 +407,15 @@ def generate_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     out = Path(cfg.out)
     if _finished(cfg):
         return out
+    if cfg.driver == "greedy":  # a grounder of another scenario or N stops here, not in a worker
+        from gapl.envs import FEATURES
+        from gapl.grounder.train import load_grounder
+
+        try:
+            load_grounder(cfg.driver_grounder, scenario=cfg.scenario, n_vehicles=cfg.vehicles_count,
+                          features=list(FEATURES))
+        except ConfigError as err:
+            raise ConfigError(f"driver_grounder: {err}") from err
     with DirLock(out, what="warm-up directory (out=)"):
         if _finished(cfg, warn=False):  # another process finished it just before we took the lock
             return out

@@ -161,3 +161,59 @@ def test_mixed_behaviour_drives_odd_episodes_with_idm_mobil(tmp_path):
     np.testing.assert_array_equal(load(rnd, 0), load(mix, 0))  # even episodes: the same random driver
     a, b = load(rnd, 1), load(mix, 1)
     assert a.shape != b.shape or not np.array_equal(a, b)  # odd episodes: IDM/MOBIL drives
+
+
+def _highway_grounder(path, n_vehicles=5, seed=0):
+    from gapl.envs import FEATURES
+    from gapl.grounder.train import save_grounder
+
+    torch.manual_seed(seed)
+    save_grounder(path, build_grounder(GrounderConfig(n_vehicles=n_vehicles, d_model=16, n_heads=2, n_layers=1)),
+                  {"scenario": "highway", "features": list(FEATURES)})
+    return str(path)
+
+
+def test_greedy_driver_options_fail_early_naming_the_field(tmp_path):
+    from gapl.effects.warmup import WarmupConfig, generate_warmup
+
+    g = _highway_grounder(tmp_path / "g.pt")
+    with pytest.raises(ConfigError, match="behaviour=mixed"):
+        WarmupConfig(out=str(tmp_path / "a"), driver="greedy", driver_grounder=g)
+    with pytest.raises(ConfigError, match="driver_grounder=<a grounder.pt>"):
+        WarmupConfig(out=str(tmp_path / "a"), behaviour="mixed", driver="greedy")
+    with pytest.raises(ConfigError, match="driver_grounder='nope.pt': no such file"):
+        WarmupConfig(out=str(tmp_path / "a"), behaviour="mixed", driver="greedy", driver_grounder="nope.pt")
+    with pytest.raises(ConfigError, match="driver=greedy only"):
+        WarmupConfig(out=str(tmp_path / "a"), behaviour="mixed", driver_grounder=g)
+    with pytest.raises(ConfigError, match="driver"):
+        WarmupConfig(out=str(tmp_path / "a"), behaviour="mixed", driver="ppo")
+    # a grounder of another scenario stops before any episode runs (no lock, no chunk)
+    cfg = WarmupConfig(scenario="merge", out=str(tmp_path / "m"), behaviour="mixed", driver="greedy",
+                       driver_grounder=g, vehicles_count=5, samples=5, workers=1)
+    with pytest.raises(ConfigError, match="driver_grounder: .*'highway', not 'merge'"):
+        generate_warmup(cfg, progress=False)
+    assert not (tmp_path / "m").exists()
+
+
+def test_greedy_driver_drives_odd_episodes_and_names_its_grounder_by_content(tmp_path):
+    from gapl.effects.warmup import WarmupConfig, chunk_path, run_episode
+
+    g0, g1 = _highway_grounder(tmp_path / "g0.pt"), _highway_grounder(tmp_path / "g1.pt", seed=1)
+    kw = dict(scenario="highway", horizon=1, vehicles_count=5, max_episode_steps=6, workers=1, behaviour="mixed",
+              epsilon=0.0)
+    idm = WarmupConfig(out=str(tmp_path / "i"), **kw)
+    greedy = WarmupConfig(out=str(tmp_path / "g"), driver="greedy", driver_grounder=g0, **kw)
+    again = WarmupConfig(out=str(tmp_path / "g2"), driver="greedy", driver_grounder=g0, **kw)
+    for cfg in (idm, greedy, again):
+        for e in (0, 1):
+            run_episode(cfg, e)
+    load = lambda cfg, e: np.load(chunk_path(cfg.out, e))["observation"]  # noqa: E731
+    np.testing.assert_array_equal(load(idm, 0), load(greedy, 0))  # even episodes: the random driver
+    a, b = load(idm, 1), load(greedy, 1)
+    assert a.shape != b.shape or not np.array_equal(a, b)  # odd episodes: the grounder's argmax drives
+    np.testing.assert_array_equal(load(greedy, 1), load(again, 1))  # deterministic for (seed, episode)
+    ident = greedy.identity()
+    assert ident["driver"] == "greedy" and ident["driver_grounder"].startswith("sha256:")
+    assert "driver" not in idm.identity() and "driver_grounder" not in idm.identity()
+    other = WarmupConfig(out=str(tmp_path / "o"), driver="greedy", driver_grounder=g1, **kw).identity()
+    assert other["driver_grounder"] != ident["driver_grounder"]
