@@ -38,7 +38,7 @@ from gapl.decision.utility import (
     UTILITY_BASELINES,
 )
 from gapl.effects.rollouts import CONTINUATIONS
-from gapl.effects.warmup import WarmupConfig
+from gapl.effects.warmup import WARMUP_BEHAVIOURS, WARMUP_DRIVERS, WarmupConfig
 from gapl.grounder.train import TrainConfig
 from gapl.llm.evaluator import LLMConfig
 
@@ -78,6 +78,12 @@ class WarmupStage:
                                "gapl.effects.rollouts)",
                                choices=CONTINUATIONS)
     workers: int = option(WarmupConfig.workers, "worker processes (1: in this process)", min=1, max=64)
+    behaviour: str = option(WarmupConfig.behaviour, "who drives the warm-up episodes: random (the paper) | mixed "
+                            "(every other episode driven by `driver`)", choices=WARMUP_BEHAVIOURS)
+    epsilon: float = option(WarmupConfig.epsilon, "behaviour=mixed: random-action chance in the driven episodes")
+    driver: str = option(WarmupConfig.driver, "behaviour=mixed: idm_mobil | greedy (argmax psi of driver_grounder)",
+                         choices=WARMUP_DRIVERS)
+    driver_grounder: str | None = option(None, "driver=greedy: the grounder.pt whose advice drives")
     out: str = option("artifacts/warmup/${scenario}-n${env.vehicles_count}", "the dataset's directory (reused when "
                       "its config matches)")
 
@@ -86,7 +92,9 @@ class WarmupStage:
         knobs = dict(env.knobs) if env.grid is None else {**env.knobs, "grid": dict(env.grid)}
         return WarmupConfig(scenario=scenario, samples=self.samples, horizon=self.horizon,
                             num_rollouts=self.num_rollouts, vehicles_count=env.vehicles_count, env=knobs,
-                            workers=self.workers, seed=0, out=self.out, continuation=self.continuation)
+                            workers=self.workers, seed=0, out=self.out, continuation=self.continuation,
+                            behaviour=self.behaviour, epsilon=self.epsilon, driver=self.driver,
+                            driver_grounder=self.driver_grounder)
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@
 # Every key, its default, its allowed values and what it means: gapl.effects.warmup.WarmupConfig (registered in
 # Hydra with `progress`, the tqdm bar, as warmup_schema; `python recipes/warmup.py --cfg job` prints the composed
 # config). Keys: scenario, samples, horizon, num_rollouts, gamma, speed_jitter, vehicles_count, env, workers,
-# seed, out, max_episode_steps, behaviour, epsilon, common_seeds, progress.
+# seed, out, max_episode_steps, behaviour, epsilon, driver, driver_grounder, common_seeds, progress.
 defaults:
   - warmup_schema
   - _self_

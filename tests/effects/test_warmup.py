@@ -118,7 +118,7 @@ def test_recipe_rejects_bad_override_before_work(tmp_path):
     # forced past hydra's struct check: the recipe names the allowed keys (the command line, end to end)
     res = subprocess.run([sys.executable, str(ROOT / "recipes" / "warmup.py"), "+horizn=3", f"out={tmp_path / 'x'}"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert res.returncode == 2 and "warm-up config: unknown key(s) ['horizn']; allowed keys: ['behaviour', 'common_seeds', 'continuation', 'env'" in res.stderr
+    assert res.returncode == 2 and "warm-up config: unknown key(s) ['horizn']; allowed keys: ['behaviour', 'common_seeds', 'continuation', 'driver', 'driver_grounder', 'env'" in res.stderr
     assert not (tmp_path / "x").exists()
 
 
