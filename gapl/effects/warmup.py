@@ -164,10 +164,10 @@ class WarmupConfig:
         if not isinstance(self.env, dict):
             raise ConfigError(f"env={self.env!r} must be a mapping of scenario knobs {list(_ENV_KNOBS)}")
         check_keys("env", self.env, _ENV_KNOBS + ("grid",))
-        if self.driver == "greedy" and self.behaviour != "mixed":
-            raise ConfigError(f"driver=greedy needs behaviour=mixed (got behaviour={self.behaviour!r}; allowed: "
-                              f"{list(WARMUP_BEHAVIOURS)})")
         if self.driver == "greedy":
+            if self.behaviour != "mixed":
+                raise ConfigError(f"driver=greedy needs behaviour=mixed (got behaviour={self.behaviour!r}; allowed: "
+                                  f"{list(WARMUP_BEHAVIOURS)})")
             if not self.driver_grounder:
                 raise ConfigError("driver=greedy needs driver_grounder=<a grounder.pt> (recipes/train_grounder.py)")
             if not Path(self.driver_grounder).is_file():

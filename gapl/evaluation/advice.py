@@ -41,9 +41,9 @@ advice enters) when one is given, else mean and std of the truth set's own effec
 (state, action) pairs. The same statistics score the truth and every source of a report.
 
 **Metrics** (:func:`score_source`), overall and per behaviour policy: argmax-psi agreement with the
-truth (the chosen action is one of the truth's psi-best, ties included); mean regret ``psi_truth(best) - psi_truth(chosen)`` next to that of a uniformly random
-choice and of the best constant action (the one action with the highest mean truth psi on the
-scored states); mean per-state Spearman correlation of the 5 psi values; per-effect MAE and R²
+truth (the chosen action is one of the truth's psi-best, ties included); mean regret
+``psi_truth(best) - psi_truth(chosen)`` next to that of a uniformly random choice and of the best
+constant action (the one action with the highest mean truth psi on the scored states); mean per-state Spearman correlation of the 5 psi values; per-effect MAE and R²
 over (state, action) pairs; crash Brier score ``mean (p - q)^2`` and expected calibration error
 (10 equal-width bins) of the source's crash probability ``p`` against the truth's K-rollout crash
 frequency ``q``, and the reliability diagram (:func:`plot_reliability`).
