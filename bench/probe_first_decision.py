@@ -1,0 +1,157 @@
+"""What decides the greedy grounder's closed loop: its advice at an episode's first decision, against the simulator.
+
+    pip install -e '.[probe]'   # scikit-learn, for --fit-states
+    python bench/probe_first_decision.py --scenario roundabout --grounder main=artifacts/grounder/roundabout-n10/grounder.pt \\
+        --episodes 16 --steps 3 --truth-rollouts 4 --fit-states 300
+
+Two measurements, both on tuning episodes (not the held-out evaluation seeds from 10,000 on):
+
+* **Closed loop** (``--episodes``, ``--steps``): the first grounder of ``--grounder`` drives ``--episodes``
+  episodes of ``recipes/evaluate.py seeds=[0]`` greedily (argmax of its psi, as ``planner=greedy`` does). At each
+  of the first ``--steps`` decisions the grounder's effects and psi and the simulator's (``--truth-rollouts`` K
+  perturbed rollouts per action, L = 10, the paper's repeat reading; psi with the grounder's statistics) are
+  printed: which action each rates best, ``psi(IDLE) - psi(SLOWER)``, the crash probabilities of IDLE, SLOWER and
+  FASTER and the rollout rewards of IDLE and SLOWER.
+* **Can the first decision be predicted?** (``--fit-states`` S): the first states of S episodes of env seed
+  base 7 (``recipes/evaluate.py seeds=[7]``), IDLE's crash probability from ``--fit-rollouts`` rollouts each, then
+  (a) each grounder's predicted crash probability of IDLE there, and (b) a gradient-boosted tree model fitted to
+  those states in 5-fold cross-validation on the observation, and on the observation plus the other vehicles'
+  destinations (hidden from the observation): R^2 and the AUC of telling "IDLE crashes in most rollouts" apart.
+
+Results: ``docs/advice.md``, section "The first decision".
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import warnings
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
+warnings.filterwarnings("ignore")
+
+import numpy as np  # noqa: E402
+
+from gapl.actions import ACTION_NAMES  # noqa: E402
+
+IDLE, FASTER, SLOWER = ACTION_NAMES.index("IDLE"), ACTION_NAMES.index("FASTER"), ACTION_NAMES.index("SLOWER")
+REWARD, CRASH = 0, 1  # gapl.effects.functions.EFFECT_NAMES order
+
+
+def closed_loop(env, grounder, episodes: int, steps: int, rollouts: int) -> list[tuple]:
+    """``(episode, step, grounder effects [5, 4], grounder psi [5], truth effects, truth psi)`` of the first
+    ``steps`` decisions of ``episodes`` greedy episodes of env seed base 0."""
+    from gapl.effects.rollouts import RolloutConfig, simulate_effects
+    from gapl.evaluation.evaluate import episode_seeds
+
+    cfg = RolloutConfig(horizon=10, num_rollouts=rollouts)
+    rows = []
+    for episode in range(episodes):
+        env_seed, _ = episode_seeds(0, episode)
+        obs, _ = env.reset(seed=int(env_seed))
+        for step in range(steps):
+            g_eff = grounder.effects(obs)
+            g_psi = grounder.psi(g_eff)
+            t_eff = simulate_effects(env, None, cfg, seed=1000 * episode + step)[0]
+            rows.append((episode, step, g_eff, g_psi, t_eff, grounder.psi(t_eff)))
+            obs, _, terminated, truncated, _ = env.step(int(np.argmax(g_psi)))
+            if terminated or truncated:
+                break
+    return rows
+
+
+def first_states(env, states: int, rollouts: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(observations [S, N, F], the first 4 other vehicles' destinations one-hot [S, 4 x destinations], IDLE's
+    crash probability [S])`` of the first states of ``states`` episodes of env seed base 7."""
+    from gapl.effects.rollouts import RolloutConfig, simulate_effects
+    from gapl.evaluation.evaluate import episode_seeds
+
+    cfg = RolloutConfig(horizon=10, num_rollouts=rollouts)
+    obs_all, ends, crash = [], [], []
+    for episode in range(states):
+        env_seed, _ = episode_seeds(7, episode)
+        obs, _ = env.reset(seed=int(env_seed))
+        ends.append([v.route[-1][1] if getattr(v, "route", None) else "" for v in env.unwrapped.road.vehicles[1:5]])
+        obs_all.append(np.asarray(obs, np.float32))
+        crash.append(simulate_effects(env, [IDLE], cfg, seed=episode)[0][0, CRASH])
+    names = sorted({e for row in ends for e in row if e})
+    dest = np.array([[float(row[i] == n) if i < len(row) else 0.0 for i in range(4) for n in names] for row in ends])
+    return np.array(obs_all), dest, np.array(crash)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenario", default="roundabout", choices=["highway", "merge", "roundabout", "intersection"])
+    ap.add_argument("--grounder", action="append", required=True, help="label=grounder.pt (repeatable; the first "
+                    "drives the closed loop)")
+    ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--truth-rollouts", type=int, default=4)
+    ap.add_argument("--fit-states", type=int, default=0, help="S > 0: the first-state prediction test on S states")
+    ap.add_argument("--fit-rollouts", type=int, default=2)
+    args = ap.parse_args()
+
+    import torch
+
+    from gapl.envs import make_gym_env
+    from gapl.evaluation.planners import _Grounder
+
+    torch.set_num_threads(1)
+    grounders = {}
+    for item in args.grounder:
+        label, _, path = item.partition("=")
+        grounders[label] = _Grounder(path, args.scenario, 10)
+    env = make_gym_env(args.scenario, vehicles_count=10)
+    label = next(iter(grounders))
+    if args.episodes:
+        rows = closed_loop(env, grounders[label], args.episodes, args.steps, args.truth_rollouts)
+        print(f"## {args.scenario}: greedy `{label}`, first {args.steps} decisions of {args.episodes} episodes "
+              f"(seed 0), simulator K = {args.truth_rollouts}\n")
+        print("| episode | step | grounder's best | simulator's best | psi(IDLE) - psi(SLOWER): grounder / simulator "
+              "| crash IDLE / SLOWER / FASTER: grounder | simulator | reward IDLE / SLOWER: grounder | simulator |")
+        print("|---:|---:|---|---|---|---|---|---|---|")
+        for ep, t, ge, gp, te, tp in rows:
+            print(f"| {ep} | {t} | {ACTION_NAMES[int(np.argmax(gp))]} | {ACTION_NAMES[int(np.argmax(tp))]} | "
+                  f"{gp[IDLE] - gp[SLOWER]:+.2f} / {tp[IDLE] - tp[SLOWER]:+.2f} | "
+                  f"{ge[IDLE, CRASH]:.2f} / {ge[SLOWER, CRASH]:.2f} / {ge[FASTER, CRASH]:.2f} | "
+                  f"{te[IDLE, CRASH]:.2f} / {te[SLOWER, CRASH]:.2f} / {te[FASTER, CRASH]:.2f} | "
+                  f"{ge[IDLE, REWARD]:.2f} / {ge[SLOWER, REWARD]:.2f} | {te[IDLE, REWARD]:.2f} / {te[SLOWER, REWARD]:.2f} |")
+        for step in range(args.steps):
+            sel = [r for r in rows if r[1] == step]
+            if not sel:
+                continue
+            gp, tp = np.array([r[3] for r in sel]), np.array([r[5] for r in sel])
+            ge, te = np.array([r[2] for r in sel]), np.array([r[4] for r in sel])
+            safe = te[:, IDLE, CRASH] == 0
+            print(f"\nstep {step} ({len(sel)} states): grounder's best SLOWER in {np.mean(gp.argmax(1) == SLOWER):.0%}, "
+                  f"the simulator's in {np.mean(tp.argmax(1) == SLOWER):.0%}; crash(IDLE) grounder "
+                  f"{ge[:, IDLE, CRASH].min():.2f}-{ge[:, IDLE, CRASH].max():.2f} (mean {ge[:, IDLE, CRASH].mean():.3f}), "
+                  f"simulator mean {te[:, IDLE, CRASH].mean():.3f}, 0 in {safe.mean():.0%} of the states; where IDLE "
+                  f"never crashes, simulator psi(IDLE) - psi(SLOWER) = {np.mean(tp[safe, IDLE] - tp[safe, SLOWER]) if safe.any() else float('nan'):+.2f}")
+    if args.fit_states:
+        from sklearn.ensemble import GradientBoostingRegressor
+        from sklearn.metrics import r2_score, roc_auc_score
+        from sklearn.model_selection import cross_val_predict
+
+        obs, dest, crash = first_states(env, args.fit_states, args.fit_rollouts)
+        label_ = (crash > 0.5).astype(int)
+        print(f"\n## first states of {args.fit_states} episodes (env seed base 7), IDLE's crash probability from "
+              f"{args.fit_rollouts} rollouts: mean {crash.mean():.3f}, above 0.5 in {label_.mean():.0%}\n")
+        print("| source | predicted crash(IDLE): min - max | R^2 | AUC (crash > 0.5) |\n|---|---|---:|---:|")
+        for name, g in grounders.items():
+            p = np.array([g.effects(o)[IDLE, CRASH] for o in obs])
+            print(f"| grounder `{name}` | {p.min():.3f} - {p.max():.3f} | {r2_score(crash, p):+.3f} | "
+                  f"{roc_auc_score(label_, p):.3f} |")
+        flat = obs[:, :, 1:].reshape(len(obs), -1)
+        for name, x in (("tree model, 5-fold CV: the observation", flat),
+                        ("tree model, 5-fold CV: + destinations", np.hstack([flat, dest]))):
+            p = cross_val_predict(GradientBoostingRegressor(n_estimators=200, max_depth=3, learning_rate=0.05,
+                                                            subsample=0.8, random_state=0), x, crash, cv=5)
+            print(f"| {name} | {p.min():.3f} - {p.max():.3f} | {r2_score(crash, p):+.3f} | "
+                  f"{roc_auc_score(label_, p):.3f} |")
+    env.close()
+
+
+if __name__ == "__main__":
+    main()
