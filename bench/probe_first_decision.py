@@ -90,6 +90,8 @@ def main() -> None:
     ap.add_argument("--truth-rollouts", type=int, default=4)
     ap.add_argument("--fit-states", type=int, default=0, help="S > 0: the first-state prediction test on S states")
     ap.add_argument("--fit-rollouts", type=int, default=2)
+    ap.add_argument("--go-threshold", type=float, default=0.06, help="the crash probability below which psi prefers "
+                    "IDLE to SLOWER at the first decision (the closed loop's psi margin / w_P; printed per source)")
     args = ap.parse_args()
 
     import torch
@@ -136,20 +138,26 @@ def main() -> None:
 
         obs, dest, crash = first_states(env, args.fit_states, args.fit_rollouts)
         label_ = (crash > 0.5).astype(int)
+
+        def go(p):
+            below = p < args.go_threshold
+            return f"{below.mean():.0%} / {below[crash == 0].mean():.0%}"
+
         print(f"\n## first states of {args.fit_states} episodes (env seed base 7), IDLE's crash probability from "
               f"{args.fit_rollouts} rollouts: mean {crash.mean():.3f}, above 0.5 in {label_.mean():.0%}\n")
-        print("| source | predicted crash(IDLE): min - max | R^2 | AUC (crash > 0.5) |\n|---|---|---:|---:|")
+        print(f"| source | predicted crash(IDLE): min - max | R^2 | AUC (crash > 0.5) | below {args.go_threshold} "
+              "(all / where IDLE never crashes) |\n|---|---|---:|---:|---|")
         for name, g in grounders.items():
             p = np.array([g.effects(o)[IDLE, CRASH] for o in obs])
             print(f"| grounder `{name}` | {p.min():.3f} - {p.max():.3f} | {r2_score(crash, p):+.3f} | "
-                  f"{roc_auc_score(label_, p):.3f} |")
+                  f"{roc_auc_score(label_, p):.3f} | {go(p)} |")
         flat = obs[:, :, 1:].reshape(len(obs), -1)
         for name, x in (("tree model, 5-fold CV: the observation", flat),
                         ("tree model, 5-fold CV: + destinations", np.hstack([flat, dest]))):
             p = cross_val_predict(GradientBoostingRegressor(n_estimators=200, max_depth=3, learning_rate=0.05,
                                                             subsample=0.8, random_state=0), x, crash, cv=5)
             print(f"| {name} | {p.min():.3f} - {p.max():.3f} | {r2_score(crash, p):+.3f} | "
-                  f"{roc_auc_score(label_, p):.3f} |")
+                  f"{roc_auc_score(label_, p):.3f} | {go(p)} |")
     env.close()
 
 
