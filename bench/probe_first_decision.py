@@ -18,7 +18,7 @@ Two measurements, both on tuning episodes (not the held-out evaluation seeds fro
   those states in 5-fold cross-validation on the observation, and on the observation plus the other vehicles'
   destinations (hidden from the observation): R^2 and the AUC of telling "IDLE crashes in most rollouts" apart.
 
-Results: ``docs/advice.md``, section "The first decision".
+Results: ``docs/advice.md``, sections "The first decision on the roundabout" and "... on the intersection".
 """
 
 from __future__ import annotations
@@ -137,27 +137,27 @@ def main() -> None:
         from sklearn.model_selection import cross_val_predict
 
         obs, dest, crash = first_states(env, args.fit_states, args.fit_rollouts)
-        label_ = (crash > 0.5).astype(int)
+        mostly_crashes = (crash > 0.5).astype(int)
 
         def go(p):
             below = p < args.go_threshold
             return f"{below.mean():.0%} / {below[crash == 0].mean():.0%}"
 
         print(f"\n## first states of {args.fit_states} episodes (env seed base 7), IDLE's crash probability from "
-              f"{args.fit_rollouts} rollouts: mean {crash.mean():.3f}, above 0.5 in {label_.mean():.0%}\n")
+              f"{args.fit_rollouts} rollouts: mean {crash.mean():.3f}, above 0.5 in {mostly_crashes.mean():.0%}\n")
         print(f"| source | predicted crash(IDLE): min - max | R^2 | AUC (crash > 0.5) | below {args.go_threshold} "
               "(all / where IDLE never crashes) |\n|---|---|---:|---:|---|")
         for name, g in grounders.items():
             p = np.array([g.effects(o)[IDLE, CRASH] for o in obs])
             print(f"| grounder `{name}` | {p.min():.3f} - {p.max():.3f} | {r2_score(crash, p):+.3f} | "
-                  f"{roc_auc_score(label_, p):.3f} | {go(p)} |")
+                  f"{roc_auc_score(mostly_crashes, p):.3f} | {go(p)} |")
         flat = obs[:, :, 1:].reshape(len(obs), -1)
         for name, x in (("tree model, 5-fold CV: the observation", flat),
                         ("tree model, 5-fold CV: + destinations", np.hstack([flat, dest]))):
             p = cross_val_predict(GradientBoostingRegressor(n_estimators=200, max_depth=3, learning_rate=0.05,
                                                             subsample=0.8, random_state=0), x, crash, cv=5)
             print(f"| {name} | {p.min():.3f} - {p.max():.3f} | {r2_score(crash, p):+.3f} | "
-                  f"{roc_auc_score(label_, p):.3f} | {go(p)} |")
+                  f"{roc_auc_score(mostly_crashes, p):.3f} | {go(p)} |")
     env.close()
 
 
