@@ -3,7 +3,7 @@
     pip install -e '.[probe]'   # scikit-learn, for --fit-states
     python bench/probe_first_decision.py --scenario roundabout --grounder main=artifacts/grounder/roundabout-n10/grounder.pt \\
         --episodes 16 --steps 3 --truth-rollouts 4
-    python bench/probe_first_decision.py --scenario roundabout --grounder main=artifacts/grounder/roundabout-n10/grounder.pt \
+    python bench/probe_first_decision.py --scenario roundabout --grounder main=artifacts/grounder/roundabout-n10/grounder.pt \\
         --episodes 0 --fit-states 1000 --fit-rollouts 4 --learning-curve
 
 Two measurements, both on tuning episodes (not the held-out evaluation seeds from 10,000 on):
