@@ -18,6 +18,9 @@ reading when that is the main job's grounder):
 * **Disagreements** of the first grounder: the most frequent (truth's best, chosen) pairs and
   ``psi(best) - psi(chosen)`` split into its four terms (reward, -20 crash, -0.3 energy, -0.2 comfort, the
   standardised effects), the truth's against the grounder's, with the crash probabilities of both actions.
+* **Sharpened crash probabilities** (a diagnostic on the truth set itself, not a setting to tune there): the first
+  grounder's crash probability raised to the power 1.5, 2, 3 and 4 (small probabilities fall, large ones stay),
+  which trades false alarms for missed crashes.
 * **Crash head per action** (the first grounder): AUC of telling "crashes in most of the truth's rollouts" apart,
   the mean truth and predicted crash probability, and on the actions the truth never saw crash, the mean
   prediction and the share of false alarms (a prediction above 0.2, i.e. a psi penalty of 4 units or more).
@@ -127,6 +130,15 @@ def main() -> None:
         never = q[:, act] == 0
         print(f"| {name} | {auroc(pc[:, act], q[:, act] > 0.5):.3f} | {q[:, act].mean():.3f} | {pc[:, act].mean():.3f} | "
               f"{pc[never, act].mean():.3f} ({never.sum()} states) | {100 * np.mean(pc[never, act] > 0.2):.0f} % |")
+
+    print(f"\nSharpened crash probabilities of {pairs[0][0]} (p ** power)\n\n| power | agreement | regret / constant "
+          "action's | SLOWER chosen |\n|---|---:|---:|---:|")
+    for power in (1, 1.5, 2, 3, 4):
+        q = first.copy()
+        q[..., 1] = q[..., 1] ** power
+        o = score_source(q, truth, mean, std)["overall"]
+        print(f"| {power} | {100 * o['agreement']:.1f} % | {o['regret'] / o['regret_constant']:.2f} | "
+              f"{100 * o['chosen_share']['SLOWER']:.0f} % |")
 
 
 if __name__ == "__main__":
