@@ -97,6 +97,13 @@ class WarmupStage:
                             driver_grounder=self.driver_grounder)
 
 
+MIRROR_CHOICES = ("auto", "on", "off")
+"""``grounder.mirror``'s values."""
+
+LEGACY_GROUNDER_MIRROR = "off"
+"""``grounder.mirror`` of a stored config written before the option existed (its grounder was not mirrored)."""
+
+
 @dataclass(frozen=True)
 class GrounderStage:
     """``grounder:`` the grounder stage (:class:`gapl.grounder.train.TrainConfig`)."""
@@ -107,10 +114,25 @@ class GrounderStage:
     patience: int = option(TrainConfig.patience, "early stopping on the validation loss [epochs]")
     lr: float = option(TrainConfig.lr, "Adam learning rate")
     batch_size: int = option(TrainConfig.batch_size, "states per minibatch (x 5 actions)")
+    mirror: str = option("auto", "average crash, energy and comfort over the state and its left-right mirror "
+                         "(gapl.grounder.model.GrounderConfig.mirror): auto (on where the road is symmetric: highway "
+                         "with one lanes_count; off elsewhere) | on (highway only) | off", choices=MIRROR_CHOICES)
 
     def config(self) -> TrainConfig:
         """The grounder training's config (validates the values)."""
         return TrainConfig(lr=self.lr, batch_size=self.batch_size, max_epochs=self.max_epochs, patience=self.patience)
+
+    def use_mirror(self, scenario: str, env: EnvConfig) -> bool:
+        """Whether the grounder mirrors (``mirror=on`` where it does not apply is a ``ConfigError``)."""
+        from gapl.grounder.train import MIRROR_SCENARIOS, check_mirror
+
+        lanes_grid = "lanes_count" in (env.grid or {})
+        if self.mirror == "on":
+            check_mirror(True, scenario, "grounder.mirror")
+            if lanes_grid:
+                raise ConfigError("grounder.mirror=on needs one lanes_count; env.grid varies it (use auto or off)")
+            return True
+        return self.mirror == "auto" and scenario in MIRROR_SCENARIOS and not lanes_grid
 
 
 @dataclass(frozen=True)
@@ -228,11 +250,13 @@ class TrainRunConfig:
     def from_stored(cls, raw: Mapping[str, Any]) -> TrainRunConfig:
         """The config stored in a run's checkpoint, read as written (unknown keys ignored, values not
         checked); a config without ``decision.env_reward_norm`` gets :data:`LEGACY_ENV_REWARD_NORM`, one without
-        ``decision.advice_credit`` gets :data:`LEGACY_ADVICE_CREDIT`."""
+        ``decision.advice_credit`` gets :data:`LEGACY_ADVICE_CREDIT`, one without ``grounder.mirror``
+        :data:`LEGACY_GROUNDER_MIRROR`."""
         decision = dict(raw.get("decision") or {})
         decision.setdefault("env_reward_norm", LEGACY_ENV_REWARD_NORM)
         decision.setdefault("advice_credit", LEGACY_ADVICE_CREDIT)
-        return from_mapping(cls, {**raw, "decision": decision}, strict=False).resolved()
+        grounder = {"mirror": LEGACY_GROUNDER_MIRROR, **(raw.get("grounder") or {})}
+        return from_mapping(cls, {**raw, "decision": decision, "grounder": grounder}, strict=False).resolved()
 
     def to_dict(self) -> dict[str, Any]:
         """The plain nested dict (what a checkpoint stores as its ``config``)."""
@@ -274,6 +298,7 @@ def check_stage_configs(cfg: TrainRunConfig) -> None:
     """``warmup:`` and ``grounder:`` convert to their stage's configs (which check their own values)."""
     cfg.warmup.config(cfg.scenario, cfg.env)
     cfg.grounder.config()
+    cfg.grounder.use_mirror(cfg.scenario, cfg.env)
 
 
 def check_preset_weights(cfg: TrainRunConfig) -> None:

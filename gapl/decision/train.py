@@ -19,7 +19,7 @@ import json
 import time
 from pathlib import Path
 
-from gapl.decision.config import TrainRunConfig
+from gapl.decision.config import LEGACY_GROUNDER_MIRROR, TrainRunConfig
 
 
 def as_config(cfg: dict | TrainRunConfig) -> TrainRunConfig:
@@ -44,6 +44,7 @@ def stage_grounder(cfg: dict | TrainRunConfig, data, meta) -> Path:
     from gapl.grounder.model import GrounderConfig
     from gapl.grounder.train import (
         GrounderFileError,
+        dataset_lanes,
         effect_metrics,
         load_grounder,
         plot_training_curves,
@@ -58,12 +59,13 @@ def stage_grounder(cfg: dict | TrainRunConfig, data, meta) -> Path:
     out = Path(cfg.grounder.out)
     ckpt = out / "grounder.pt"
     tcfg = cfg.grounder.config()
+    mirror = cfg.grounder.use_mirror(cfg.scenario, cfg.env)
 
     def reusable(warn: bool) -> bool:  # a readable grounder.pt of this data and config (a damaged one is retrained)
         if not ckpt.exists():
             return False
         try:
-            _, old = load_grounder(ckpt, scenario=cfg.scenario, n_vehicles=cfg.env.vehicles_count)
+            model, old = load_grounder(ckpt, scenario=cfg.scenario, n_vehicles=cfg.env.vehicles_count)
         except GrounderFileError as err:
             if warn:
                 import logging
@@ -71,7 +73,7 @@ def stage_grounder(cfg: dict | TrainRunConfig, data, meta) -> Path:
                 logging.getLogger("gapl.gapl_ppo").warning("%s -- retraining it from the warm-up data", err)
             return False
         return old.get("data_identity") == meta["identity"] and old.get("data_states") == meta["states"] \
-            and old.get("train_config") == json.loads(json.dumps(tcfg.__dict__))
+            and old.get("train_config") == json.loads(json.dumps(tcfg.__dict__)) and model.cfg.mirror == mirror
 
     if reusable(warn=True):  # a finished grounder is read without the lock
         return ckpt
@@ -81,7 +83,8 @@ def stage_grounder(cfg: dict | TrainRunConfig, data, meta) -> Path:
         data = data.to_tensordict()
         obs, eff = data["observation"], data["effects"]
         tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
-        mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2])
+        mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2], mirror=mirror,
+                              lanes=dataset_lanes(meta, "grounder.mirror") if mirror else 0)
         model, hist = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, progress=cfg.progress,
                                      checkpoint=out / "train_state.pt", resume=cfg.resume)
         metrics = effect_metrics(predict(model, obs[va]).numpy(), eff[va].numpy())
@@ -131,6 +134,10 @@ def load_resume_state(cfg: TrainRunConfig, out: Path) -> dict | None:
     state = stored.state
     raw = dict(stored.raw_config)
     raw["decision"] = {"advice_credit": LEGACY_ADVICE_CREDIT, **(raw.get("decision") or {})}
+    # written before grounder.mirror: its grounder was not mirrored, which is what the current value means where
+    # it turns the mirror off (auto on merge), so only a change to a mirrored grounder is a difference
+    unmirrored = cfg.grounder.mirror if not cfg.grounder.use_mirror(cfg.scenario, cfg.env) else LEGACY_GROUNDER_MIRROR
+    raw["grounder"] = {"mirror": unmirrored, **(raw.get("grounder") or {})}
     diffs = config_differences(raw, cfg.to_dict())
     if diffs:
         raise ConfigError(f"resume=true: {state_path} was written with another config (checkpoint -> now: "

@@ -114,7 +114,7 @@ def _scenarios() -> tuple[str, ...]:
 
 _ENV_KNOBS = (
     "lanes_count", "vehicles_density", "simulation_frequency", "policy_frequency", "duration", "highway_base",
-    "fast_sim",
+    "fast_sim", "see_behind",
 )
 
 

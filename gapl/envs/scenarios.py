@@ -100,6 +100,7 @@ def scenario_config(
     highway_base: str = "highway-fast-v0",
     overrides: dict[str, Any] | None = None,
     fast_sim: bool = True,
+    see_behind: bool = False,
 ) -> tuple[str, dict[str, Any]]:
     """Validate the knobs and return ``(env_id, full highway-env config)``.
 
@@ -118,10 +119,15 @@ def scenario_config(
         fast_sim: build the env from :mod:`gapl.envs.fast_sim`'s exact fast twins (``True``) or from
             stock highway-env (``False``); the same simulation bit for bit, so it does not change the
             config returned here (:func:`make_gym_env` uses it).
+        see_behind: also observe the vehicles more than two car lengths behind the ego (highway-env's
+            ``KinematicObservation(see_behind=...)``; its default, ``False``, drops them, so a car closing in
+            from behind in the target lane of a lane change is not in the observation).
     """
     check_choice("scenario", scenario, SCENARIOS)
     if not isinstance(fast_sim, bool):
         raise ConfigError(f"fast_sim={fast_sim!r} must be a boolean; allowed values: [True, False]")
+    if not isinstance(see_behind, bool):
+        raise ConfigError(f"see_behind={see_behind!r} must be a boolean; allowed values: [True, False]")
     check_int("vehicles_count", vehicles_count, min_value=2, max_value=50)
     env_id = SCENARIOS[scenario]
     if scenario == "highway":
@@ -133,6 +139,7 @@ def scenario_config(
             "features": list(FEATURES),
             "normalize": True,
             "order": "sorted",
+            "see_behind": see_behind,
         },
         "action": {"type": "DiscreteMetaAction", "lateral": True, "longitudinal": True},
     }

@@ -17,6 +17,14 @@ their loss is MSE on the standardised values. The crash target is a probability 
 of crashing rollouts, 0/1 when K = 1), so its head is trained with binary cross-entropy on the
 logit, which keeps the output in [0, 1] and does not saturate on the many exact zeros.
 
+**Mirror** (``GrounderConfig.mirror``, highway only): a straight road of equal lanes looks the same in a mirror,
+with LANE_LEFT and LANE_RIGHT swapped, and highway-env's traffic is nearly symmetric too (MOBIL tries the left lane
+first), so the crash probability, energy and comfort of an action are (nearly) those of the swapped action in the
+mirrored state. With ``mirror=True`` one pass runs over the state and its mirror (:func:`mirror_observation`) and
+those three effects are the mean of the two views' head outputs (the crash head: the mean logit); the reward is
+the state's own, since highway's reward pays the right lane. Trained that way, every warm-up state teaches the crash,
+energy and comfort heads about its mirror too (``docs/advice.md``, "The mirror").
+
 ``GrounderMLP`` is the baseline of the same interface (flattened observation -> 5 x 4), used to
 check that the Transformer earns its keep.
 """
@@ -34,6 +42,9 @@ from gapl.effects.functions import N_EFFECTS
 
 CRASH = 1
 REGRESSED = (0, 2, 3)  # reward, energy, comfort: standardised + MSE
+MIRRORED = (2, 3)  # energy, comfort: averaged over the mirror (with the crash probability); the reward is not
+MIRROR_ACTIONS = (2, 1, 0, 3, 4)  # LANE_LEFT <-> LANE_RIGHT
+MAX_LANES = 8
 
 
 @dataclass(frozen=True)
@@ -46,10 +57,16 @@ class GrounderConfig:
     n_layers: int = 2
     dropout: float = 0.0
     ego_relative: bool = False  # also feed each vehicle's (x, y, vx, vy) minus the ego's (transformer only)
+    mirror: bool = False  # average crash, energy and comfort over the state and its left-right mirror (highway)
+    lanes: int = 0  # mirror: lanes of the straight road (the dataset's lanes_count; set from the data)
 
     def __post_init__(self):
         check_choice("arch", self.arch, ("transformer", "mlp"))
         check_choice("ego_relative", self.ego_relative, (True, False))
+        check_choice("mirror", self.mirror, (True, False))
+        check_int("lanes", self.lanes, min_value=0, max_value=MAX_LANES)
+        if self.mirror and self.lanes < 2:
+            raise ValueError(f"mirror=True needs the road's lanes (2..{MAX_LANES}), got lanes={self.lanes}")
         check_int("n_vehicles", self.n_vehicles, min_value=1)
         check_int("n_features", self.n_features, min_value=2)
         check_int("d_model", self.d_model, min_value=4)
@@ -80,7 +97,25 @@ class _Base(nn.Module):
         return (effects - self.target_mean) / self.target_std
 
     def raw(self, observation: torch.Tensor) -> torch.Tensor:
-        """Head outputs before de-normalisation: ``[..., 5, 4]``; index 1 is the crash logit."""
+        """Head outputs before de-normalisation: ``[..., 5, 4]``; index 1 is the crash logit.
+
+        With ``mirror``, one pass over the state and its mirror (:func:`mirror_observation`): the reward
+        is the state's own (highway's reward pays the right lane, so it is not symmetric); energy, comfort
+        and the crash logit are the mean of the two views' (the mean logit: a geometric mean of the crash
+        odds; the mean probability made the advice brake more, ``docs/advice.md``, "The mirror")."""
+        self._check_obs(observation)
+        if not self.cfg.mirror:
+            return self._raw(observation)
+        batch = observation.shape[:-2]
+        obs = observation.reshape(-1, *observation.shape[-2:])
+        z, zm = self._raw(torch.cat([obs, mirror_observation(obs, self.cfg.lanes)])).split(obs.shape[0])
+        zm = zm[:, list(MIRROR_ACTIONS)]
+        out = torch.stack([z[..., 0], (z[..., CRASH] + zm[..., CRASH]) / 2, (z[..., 2] + zm[..., 2]) / 2,
+                           (z[..., 3] + zm[..., 3]) / 2], -1)
+        return out.reshape(*batch, N_ACTIONS, N_EFFECTS)
+
+    def _raw(self, observation: torch.Tensor) -> torch.Tensor:
+        """The architecture's head outputs ``[..., 5, 4]`` of one view."""
         raise NotImplementedError
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
@@ -123,8 +158,7 @@ class GrounderTransformer(_Base):
         types[0] = 0
         self.register_buffer("types", types, persistent=False)
 
-    def raw(self, observation: torch.Tensor) -> torch.Tensor:
-        self._check_obs(observation)
+    def _raw(self, observation: torch.Tensor) -> torch.Tensor:
         batch = observation.shape[:-2]
         obs = observation.reshape(-1, *observation.shape[-2:])
         present = obs[..., 0] > 0.5
@@ -153,12 +187,27 @@ class GrounderMLP(_Base):
         )
         self.heads = _Heads(d)
 
-    def raw(self, observation: torch.Tensor) -> torch.Tensor:
-        self._check_obs(observation)
+    def _raw(self, observation: torch.Tensor) -> torch.Tensor:
         batch = observation.shape[:-2]
         obs = observation.reshape(-1, self.cfg.n_vehicles * self.cfg.n_features)
         h = self.trunk(obs).reshape(-1, N_ACTIONS, self.cfg.d_model)
         return self.heads(h).reshape(*batch, N_ACTIONS, N_EFFECTS)
+
+
+def mirror_observation(observation: torch.Tensor, lanes: int) -> torch.Tensor:
+    """The left-right mirror of highway Kinematics observations ``[..., N, 5]`` on a straight road of ``lanes`` lanes.
+
+    highway-env observes the ego in the road frame and the others relative to it, normalised to [-1, 1] over
+    ``+-4 m x lanes`` laterally, so lane ``k``'s centre is ``y = k / lanes``: the ego's ``y`` becomes
+    ``(lanes - 1) / lanes - y``, the others' relative ``y`` and everyone's ``vy`` change sign, and the rest
+    (presence, ``x``, ``vx``, padding rows of zeros) stays. LANE_LEFT in the mirror is LANE_RIGHT in the state
+    (:data:`MIRROR_ACTIONS`).
+    """
+    out = observation.clone()
+    out[..., 1:, 2] = -observation[..., 1:, 2]
+    out[..., 0, 2] = (lanes - 1) / lanes - observation[..., 0, 2]
+    out[..., 4] = -observation[..., 4]
+    return out
 
 
 def build_grounder(cfg: GrounderConfig) -> _Base:

@@ -400,7 +400,7 @@ def load_grounder(
 
 
 # ------------------------------------------------------------------ the training run (recipes/train_grounder.py)
-DATA_SHAPE_FIELDS = ("n_vehicles", "n_features")
+DATA_SHAPE_FIELDS = ("n_vehicles", "n_features", "lanes")
 """:class:`~gapl.grounder.model.GrounderConfig` fields taken from the dataset, not from the config."""
 
 MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(GrounderConfig) if f.name not in DATA_SHAPE_FIELDS)
@@ -426,7 +426,8 @@ class GrounderRunConfig:
                                        "(null: all)", min=1)
     model: dict = option(default_factory=model_defaults, doc="gapl.grounder.model.GrounderConfig without the data's "
                          f"shape: {', '.join(MODEL_FIELDS)} (arch: transformer | mlp, the baseline; ego_relative: also "
-                         "feed each vehicle's features minus the ego's)")
+                         "feed each vehicle's features minus the ego's; mirror: average crash, energy and comfort over "
+                         "the state and its left-right mirror, highway only)")
     train: TrainConfig = field(default_factory=TrainConfig)
     progress: bool = option(True, "progress bar")
     resume: bool = option(False, "continue from out/train_state.pt (written after every epoch)")
@@ -441,10 +442,12 @@ class GrounderRunConfig:
         return dataclasses.replace(self, data=interpolate(self, self.data), out=interpolate(self, self.out))
 
     def model_config(self, n_vehicles: int = GrounderConfig.n_vehicles,
-                     n_features: int = GrounderConfig.n_features) -> GrounderConfig:
-        """The model's :class:`~gapl.grounder.model.GrounderConfig` for data of that shape (checks ``model:``)."""
+                     n_features: int = GrounderConfig.n_features, lanes: int = 3) -> GrounderConfig:
+        """The model's :class:`~gapl.grounder.model.GrounderConfig` for data of that shape (checks ``model:``;
+        ``lanes``: the dataset's lanes_count, used by ``model.mirror``)."""
         try:
-            return GrounderConfig(n_vehicles=n_vehicles, n_features=n_features, **self.model)
+            return GrounderConfig(n_vehicles=n_vehicles, n_features=n_features,
+                                  lanes=lanes if self.model.get("mirror") else 0, **self.model)
         except (ConfigError, ValueError) as err:
             raise ConfigError(f"model.{err}") from None
 
@@ -454,7 +457,28 @@ class GrounderRunConfig:
 
         check_keys("model", self.model, MODEL_FIELDS)
         self.model_config()  # shape fields get their defaults here; the dataset sets them later
+        check_mirror(self.model.get("mirror", False), self.scenario, "model.mirror")
         check_logger(self.logger)  # a missing optional package stops here, before any data is read
+
+
+MIRROR_SCENARIOS = ("highway",)
+"""Scenarios whose road is left-right symmetric (a straight road of equal lanes; ``GrounderConfig.mirror``)."""
+
+
+def check_mirror(mirror: bool, scenario: str, field: str) -> None:
+    """``mirror`` applies to :data:`MIRROR_SCENARIOS` only (``ConfigError`` naming ``field``)."""
+    if mirror and scenario not in MIRROR_SCENARIOS:
+        raise ConfigError(f"{field}=true applies to scenarios {list(MIRROR_SCENARIOS)} (a left-right symmetric road), "
+                          f"not scenario={scenario!r}")
+
+
+def dataset_lanes(meta: Mapping[str, Any], field: str) -> int:
+    """The warm-up dataset's one ``lanes_count`` (``ConfigError`` naming ``field`` for a grid over the lanes)."""
+    grid = (meta.get("config", {}).get("env") or {}).get("grid") or {}
+    if "lanes_count" in grid:
+        raise ConfigError(f"{field}=true needs a dataset of one lanes_count; this one varies it over its env.grid "
+                          f"{grid['lanes_count']}")
+    return int(meta["env_config"]["lanes_count"])
 
 
 def validate(cfg: GrounderRunConfig | Mapping[str, Any]) -> GrounderRunConfig:
@@ -510,7 +534,8 @@ def _train_and_save(cfg: GrounderRunConfig, data, meta) -> dict[str, Any]:
     tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
     if cfg.limit_samples is not None:
         tr = tr[: max(1, int(cfg.limit_samples) // 5)]
-    mcfg = cfg.model_config(n_vehicles=obs.shape[1], n_features=obs.shape[2])
+    mcfg = cfg.model_config(n_vehicles=obs.shape[1], n_features=obs.shape[2],
+                            lanes=dataset_lanes(meta, "model.mirror") if cfg.model.get("mirror") else 0)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     logger = RunLogger(cfg.logger, out)  # logs/ (CSV) + the chosen one (docs/logging.md)

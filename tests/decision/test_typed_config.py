@@ -184,3 +184,28 @@ def test_run_checkpoint_reads_the_stored_config(tmp_path):
     path.write_bytes(b"garbage")
     with pytest.raises(DamagedFileError, match="is damaged"):
         RunCheckpoint.load(path, fix=EVAL_FIX)
+
+
+def test_grounder_mirror_is_on_where_the_road_is_symmetric():
+    from gapl.decision.config import TrainRunConfig
+
+    def mirror(**raw):
+        cfg = TrainRunConfig.from_dict(raw)
+        return cfg.grounder.use_mirror(cfg.scenario, cfg.env)
+
+    assert mirror(scenario="highway") is True  # auto
+    assert mirror(scenario="merge") is False
+    assert mirror(scenario="highway", grounder={"mirror": "off"}) is False
+    assert mirror(scenario="highway", env={"knobs": {"lanes_count": 4}}, grounder={"mirror": "on"}) is True
+    assert mirror(scenario="highway", env={"grid": {"lanes_count": [2, 4]}}) is False  # auto: lanes vary
+    with pytest.raises(ConfigError, match=r"grounder.mirror=true applies to scenarios \['highway'\].*'roundabout'"):
+        TrainRunConfig.from_dict({"scenario": "roundabout", "grounder": {"mirror": "on"}})
+    with pytest.raises(ConfigError, match="grounder.mirror=on needs one lanes_count"):
+        TrainRunConfig.from_dict({"scenario": "highway", "grounder": {"mirror": "on"},
+                                  "env": {"grid": {"lanes_count": [2, 4]}}})
+    with pytest.raises(ConfigError, match=r"grounder.mirror='yes'.*allowed values: \['auto', 'on', 'off'\]"):
+        TrainRunConfig.from_dict({"grounder": {"mirror": "yes"}})
+    # a config stored before the option existed: its grounder was not mirrored
+    stored = TrainRunConfig.from_dict({"scenario": "highway"}).to_dict()
+    del stored["grounder"]["mirror"]
+    assert TrainRunConfig.from_stored(stored).grounder.mirror == "off"

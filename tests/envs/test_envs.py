@@ -47,6 +47,34 @@ def test_knobs_take_effect():
     assert core.config["observation"]["features"] == list(FEATURES)
 
 
+@pytest.mark.parametrize("fast_sim", [True, False])
+def test_see_behind_adds_the_vehicles_behind_the_ego(fast_sim):
+    """highway-env's default observation drops every vehicle more than two car lengths behind the ego
+    (in its lane coordinate); ``see_behind=True`` keeps them, and the stock and fast envs agree."""
+    from gapl.envs import make_gym_env
+
+    obs = {}
+    for see_behind in (False, True):
+        env = make_gym_env("highway", fast_sim=fast_sim, see_behind=see_behind)
+        o, _ = env.reset(seed=3)
+        for _ in range(8):  # FASTER: the ego overtakes, traffic falls behind
+            o, *_ = env.step(3)
+        core = env.unwrapped
+        assert core.config["observation"]["see_behind"] is see_behind
+        behind = [v for v in core.road.vehicles if v is not core.vehicle and core.vehicle.lane_distance_to(v) < -10.0
+                  and ((v.position - core.vehicle.position) ** 2).sum() ** 0.5 < core.PERCEPTION_DISTANCE]
+        assert behind  # the scene has such vehicles either way
+        obs[see_behind] = o
+    from highway_env.vehicle.kinematics import Vehicle
+
+    x_limit = -2 * Vehicle.LENGTH / (5 * Vehicle.MAX_SPEED)  # -2 lengths in highway-env's normalised relative x
+    present = obs[False][1:, 0] > 0.5
+    assert (obs[False][1:, 1][present] >= x_limit - 1e-6).all()
+    present = obs[True][1:, 0] > 0.5
+    assert (obs[True][1:, 1][present] < x_limit).sum() >= 1
+    assert not (obs[True] == obs[False]).all()
+
+
 def test_intersection_does_not_change_other_scenarios_idm_parameters():
     from highway_env.vehicle.behavior import IDMVehicle
 
@@ -72,6 +100,7 @@ def test_highway_uses_fast_base_by_default():
         (dict(scenario="roundabout", lanes_count=3), r"lanes_count applies to scenarios \['highway'\]"),
         (dict(scenario="highway", vehicles_count=1), r"vehicles_count=1"),
         (dict(scenario="highway", highway_base="highway-v9"), r"highway_base.*highway-fast-v0"),
+        (dict(scenario="merge", see_behind="yes"), r"see_behind='yes' must be a boolean; allowed values: \[True, False\]"),
     ],
 )
 def test_bad_config(kwargs, match):
