@@ -4,7 +4,8 @@
 
 1. Forward latency of one pass over 4 envs x 5 actions (batch of 4 observations), torch.no_grad,
    1 and 2 intra-op threads; median and p90 over --iters calls. Paper: 13 ms on an A10; goal <= 2 ms.
-   Also the same weights with ``mirror`` (``GrounderConfig.mirror``: the state and its mirror in one pass).
+   Also the same weights with and without ``mirror`` (``GrounderConfig.mirror``: the state and its mirror in one
+   pass); the collector uses the checkpoint as it is.
 2. Collector frames/s on one env with and without GrounderTransform (random policy, same seeds),
    runs interleaved A/B/A/B..., best of --repeats each. Goal: <= 5 % slower with the transform.
 
@@ -91,13 +92,13 @@ def main():
     n_params = sum(p.numel() for p in model.parameters())
     print(f"grounder {model.cfg.arch}, d_model {model.cfg.d_model}, {model.cfg.n_layers} layers, {n_params} parameters")
     print("\n| forward, 4 envs x 5 actions | median ms | p90 ms |\n|---|---|---|")
-    mirrored = build_grounder(dataclasses.replace(model.cfg, mirror=True, lanes=model.cfg.lanes or 3))
-    mirrored.load_state_dict(model.state_dict())
-    mirrored.eval()
+    views = {}
+    for mirror in (False, True):  # the same weights, one view or the state and its mirror
+        m = build_grounder(dataclasses.replace(model.cfg, mirror=mirror, lanes=(model.cfg.lanes or 3) if mirror else 0))
+        m.load_state_dict(model.state_dict())
+        views["mirror, " if mirror else ""] = m.eval()
     for threads in (1, 2):
-        for name, m in (("", model) if not model.cfg.mirror else ("mirror, ", model), ("mirror, ", mirrored)):
-            if m is mirrored and model.cfg.mirror:
-                continue
+        for name, m in views.items():
             med, p90 = latency(m, obs, a.iters, threads)
             print(f"| {name}{threads} thread(s) | {med:.3f} | {p90:.3f} |")
     plain, grounded = [], []
