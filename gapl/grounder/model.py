@@ -42,7 +42,6 @@ from gapl.effects.functions import N_EFFECTS
 
 CRASH = 1
 REGRESSED = (0, 2, 3)  # reward, energy, comfort: standardised + MSE
-MIRRORED = (2, 3)  # energy, comfort: averaged over the mirror (with the crash probability); the reward is not
 MIRROR_ACTIONS = (2, 1, 0, 3, 4)  # LANE_LEFT <-> LANE_RIGHT
 MAX_LANES = 8
 
@@ -110,8 +109,7 @@ class _Base(nn.Module):
         obs = observation.reshape(-1, *observation.shape[-2:])
         z, zm = self._raw(torch.cat([obs, mirror_observation(obs, self.cfg.lanes)])).split(obs.shape[0])
         zm = zm[:, list(MIRROR_ACTIONS)]
-        out = torch.stack([z[..., 0], (z[..., CRASH] + zm[..., CRASH]) / 2, (z[..., 2] + zm[..., 2]) / 2,
-                           (z[..., 3] + zm[..., 3]) / 2], -1)
+        out = torch.cat([z[..., :CRASH], (z[..., CRASH:] + zm[..., CRASH:]) / 2], -1)  # reward first, then the rest
         return out.reshape(*batch, N_ACTIONS, N_EFFECTS)
 
     def _raw(self, observation: torch.Tensor) -> torch.Tensor:
