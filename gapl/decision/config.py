@@ -128,7 +128,7 @@ class GrounderStage:
 
         lanes_grid = "lanes_count" in (env.grid or {})
         if self.mirror == "on":
-            check_mirror(True, scenario, "grounder.mirror")
+            check_mirror(True, scenario, "grounder.mirror", given="on")
             if lanes_grid:
                 raise ConfigError("grounder.mirror=on needs one lanes_count; env.grid varies it (use auto or off)")
             return True

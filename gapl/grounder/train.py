@@ -465,11 +465,12 @@ MIRROR_SCENARIOS = ("highway",)
 """Scenarios whose road is left-right symmetric (a straight road of equal lanes; ``GrounderConfig.mirror``)."""
 
 
-def check_mirror(mirror: bool, scenario: str, field: str) -> None:
-    """``mirror`` applies to :data:`MIRROR_SCENARIOS` only (``ConfigError`` naming ``field``)."""
+def check_mirror(mirror: bool, scenario: str, field: str, given: str = "true") -> None:
+    """``mirror`` applies to :data:`MIRROR_SCENARIOS` only (``ConfigError`` naming ``field`` and the value
+    ``given``)."""
     if mirror and scenario not in MIRROR_SCENARIOS:
-        raise ConfigError(f"{field}=true applies to scenarios {list(MIRROR_SCENARIOS)} (a left-right symmetric road), "
-                          f"not scenario={scenario!r}")
+        raise ConfigError(f"{field}={given} applies to scenarios {list(MIRROR_SCENARIOS)} (a left-right symmetric "
+                          f"road), not scenario={scenario!r}")
 
 
 def dataset_lanes(meta: Mapping[str, Any], field: str) -> int:

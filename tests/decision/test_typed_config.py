@@ -198,7 +198,7 @@ def test_grounder_mirror_is_on_where_the_road_is_symmetric():
     assert mirror(scenario="highway", grounder={"mirror": "off"}) is False
     assert mirror(scenario="highway", env={"knobs": {"lanes_count": 4}}, grounder={"mirror": "on"}) is True
     assert mirror(scenario="highway", env={"grid": {"lanes_count": [2, 4]}}) is False  # auto: lanes vary
-    with pytest.raises(ConfigError, match=r"grounder.mirror=true applies to scenarios \['highway'\].*'roundabout'"):
+    with pytest.raises(ConfigError, match=r"grounder.mirror=on applies to scenarios \['highway'\].*'roundabout'"):
         TrainRunConfig.from_dict({"scenario": "roundabout", "grounder": {"mirror": "on"}})
     with pytest.raises(ConfigError, match="grounder.mirror=on needs one lanes_count"):
         TrainRunConfig.from_dict({"scenario": "highway", "grounder": {"mirror": "on"},
