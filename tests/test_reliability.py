@@ -537,8 +537,8 @@ def test_main_job_stops_when_the_provider_keeps_failing(tmp_path, shared_stages,
     (dict(scenario="city"), r"scenario='city' is not allowed; allowed values: \['highway', 'merge', 'roundabout', "
                             r"'intersection'\]"),
     (dict(epochs=3), r"config: unknown key\(s\) \['epochs'\]; allowed keys: \['data', "),
-    (dict(model={"arch": "transformer", "width": 8}), r"model: unknown key\(s\) \['width'\]; allowed keys: \['arch', "
-                                                      r"'d_model', 'dropout', 'ego_relative', 'mirror', 'n_heads', 'n_layers'\]"),
+    (dict(model={"arch": "transformer", "width": 8}), r"model: unknown key\(s\) \['width'\]; allowed keys: \['approach', "
+                                                      r"'arch', 'd_model', 'dropout', 'ego_relative', 'mirror', 'n_heads', 'n_layers'\]"),
     (dict(model={"arch": "rnn"}), r"model.arch='rnn' is not allowed; allowed values: \['transformer', 'mlp'\]"),
     (dict(model={"dropout": 1.5}), r"model.dropout=1.5 is out of range; allowed values: numbers in \[0.0, 0.99\]"),
     (dict(train={"lr": "fast"}), r"train.lr='fast' must be a number; allowed values: numbers in \(0.0, 1.0\]"),

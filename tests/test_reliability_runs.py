@@ -207,6 +207,7 @@ def test_resume_of_a_checkpoint_written_before_advice_credit_reads_it_as_return(
     state = torch.load(path, map_location="cpu", weights_only=False)
     del state["config"]["decision"]["advice_credit"]
     del state["config"]["grounder"]["mirror"]  # also before grounder.mirror: auto on this scenario reads the same
+    del state["config"]["grounder"]["approach"]  # and before grounder.approach: its grounder had none
     torch.save(state, path)
     with pytest.raises(ConfigError, match="decision.advice_credit: 'return' -> 'step'"):
         recipe.run(compose(run_copy, stages, "ppo.total_frames=32", "resume=true", "decision.advice_credit=step"))

@@ -117,6 +117,8 @@ class GrounderStage:
     mirror: str = option("auto", "average crash, energy and comfort over the state and its left-right mirror "
                          "(gapl.grounder.model.GrounderConfig.mirror): auto (on where the road is symmetric: highway "
                          "with one lanes_count; off elsewhere) | on (highway only) | off", choices=MIRROR_CHOICES)
+    approach: bool = option(False, "also feed the grounder closest-approach features per action and vehicle "
+                            "(gapl.grounder.approach; docs/advice.md, \"Closest-approach features\")")
 
     def config(self) -> TrainConfig:
         """The grounder training's config (validates the values)."""
@@ -251,11 +253,11 @@ class TrainRunConfig:
         """The config stored in a run's checkpoint, read as written (unknown keys ignored, values not
         checked); a config without ``decision.env_reward_norm`` gets :data:`LEGACY_ENV_REWARD_NORM`, one without
         ``decision.advice_credit`` gets :data:`LEGACY_ADVICE_CREDIT`, one without ``grounder.mirror``
-        :data:`LEGACY_GROUNDER_MIRROR`."""
+        :data:`LEGACY_GROUNDER_MIRROR`, one without ``grounder.approach`` ``False`` (its grounder had none)."""
         decision = dict(raw.get("decision") or {})
         decision.setdefault("env_reward_norm", LEGACY_ENV_REWARD_NORM)
         decision.setdefault("advice_credit", LEGACY_ADVICE_CREDIT)
-        grounder = {"mirror": LEGACY_GROUNDER_MIRROR, **(raw.get("grounder") or {})}
+        grounder = {"mirror": LEGACY_GROUNDER_MIRROR, "approach": False, **(raw.get("grounder") or {})}
         return from_mapping(cls, {**raw, "decision": decision, "grounder": grounder}, strict=False).resolved()
 
     def to_dict(self) -> dict[str, Any]:
@@ -299,6 +301,9 @@ def check_stage_configs(cfg: TrainRunConfig) -> None:
     cfg.warmup.config(cfg.scenario, cfg.env)
     cfg.grounder.config()
     cfg.grounder.use_mirror(cfg.scenario, cfg.env)
+    if cfg.grounder.approach and cfg.env.grid:
+        raise ConfigError(f"grounder.approach=true needs one env configuration (the observation's ranges); env.grid "
+                          f"varies {sorted(cfg.env.grid)}")
 
 
 def check_preset_weights(cfg: TrainRunConfig) -> None:

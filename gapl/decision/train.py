@@ -44,6 +44,7 @@ def stage_grounder(cfg: dict | TrainRunConfig, data, meta) -> Path:
     from gapl.grounder.model import GrounderConfig
     from gapl.grounder.train import (
         GrounderFileError,
+        dataset_frame,
         dataset_lanes,
         effect_metrics,
         load_grounder,
@@ -73,7 +74,8 @@ def stage_grounder(cfg: dict | TrainRunConfig, data, meta) -> Path:
                 logging.getLogger("gapl.gapl_ppo").warning("%s -- retraining it from the warm-up data", err)
             return False
         return old.get("data_identity") == meta["identity"] and old.get("data_states") == meta["states"] \
-            and old.get("train_config") == json.loads(json.dumps(tcfg.__dict__)) and model.cfg.mirror == mirror
+            and old.get("train_config") == json.loads(json.dumps(tcfg.__dict__)) and model.cfg.mirror == mirror \
+            and model.cfg.approach == cfg.grounder.approach
 
     if reusable(warn=True):  # a finished grounder is read without the lock
         return ckpt
@@ -84,7 +86,9 @@ def stage_grounder(cfg: dict | TrainRunConfig, data, meta) -> Path:
         obs, eff = data["observation"], data["effects"]
         tr, va = split_by_episode(data["episode"], tcfg.val_fraction, tcfg.seed)
         mcfg = GrounderConfig(n_vehicles=obs.shape[1], n_features=obs.shape[2], mirror=mirror,
-                              lanes=dataset_lanes(meta, "grounder.mirror") if mirror else 0)
+                              lanes=dataset_lanes(meta, "grounder.mirror") if mirror else 0,
+                              approach=cfg.grounder.approach,
+                              frame=dataset_frame(meta, "grounder.approach") if cfg.grounder.approach else ())
         model, hist = train_grounder(obs[tr], eff[tr], obs[va], eff[va], mcfg, tcfg, progress=cfg.progress,
                                      checkpoint=out / "train_state.pt", resume=cfg.resume)
         metrics = effect_metrics(predict(model, obs[va]).numpy(), eff[va].numpy())
@@ -137,7 +141,7 @@ def load_resume_state(cfg: TrainRunConfig, out: Path) -> dict | None:
     # written before grounder.mirror: its grounder was not mirrored, which is what the current value means where
     # it turns the mirror off (auto on merge), so only a change to a mirrored grounder is a difference
     unmirrored = cfg.grounder.mirror if not cfg.grounder.use_mirror(cfg.scenario, cfg.env) else LEGACY_GROUNDER_MIRROR
-    raw["grounder"] = {"mirror": unmirrored, **(raw.get("grounder") or {})}
+    raw["grounder"] = {"mirror": unmirrored, "approach": False, **(raw.get("grounder") or {})}
     diffs = config_differences(raw, cfg.to_dict())
     if diffs:
         raise ConfigError(f"resume=true: {state_path} was written with another config (checkpoint -> now: "

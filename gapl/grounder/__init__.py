@@ -1,6 +1,7 @@
 """Simulation-based Effect Grounder GRO_phi (paper: "Simulation-based Effect Grounder", Appendix A).
 
 * :mod:`gapl.grounder.model`      the multi-head Transformer: state x action -> 4 effects, its config
+* :mod:`gapl.grounder.approach`   optional closest-approach features of the observation (``model.approach``)
 * :mod:`gapl.grounder.train`      training on the warm-up set, checkpoint files, effect metrics, the
                                   training run of ``recipes/train_grounder.py``
 * :mod:`gapl.grounder.report`     accuracy against the warm-up size, Table 3 (``recipes/grounder_report.py``)

@@ -25,6 +25,11 @@ those three effects are the mean of the two views' head outputs (the crash head:
 the state's own, since highway's reward pays the right lane. Trained that way, every warm-up state teaches the crash,
 energy and comfort heads about its mirror too (``docs/advice.md``, "The mirror").
 
+**Closest-approach features** (``GrounderConfig.approach``, any scenario; off by default): each action's query
+token also gets the geometry of that action held for the horizon against the observed vehicles at their observed
+velocities, and each vehicle's token the same under IDLE (:mod:`gapl.grounder.approach`; the observation's ranges
+come from the dataset, ``GrounderConfig.frame``).
+
 ``GrounderMLP`` is the baseline of the same interface (flattened observation -> 5 x 4), used to
 check that the Transformer earns its keep.
 """
@@ -39,6 +44,7 @@ from torch import nn
 from gapl.actions import N_ACTIONS
 from gapl.config import check_choice, check_float, check_int
 from gapl.effects.functions import N_EFFECTS
+from gapl.grounder.approach import N_ACTION_FEATURES, N_VEHICLE_FEATURES, ObservationFrame, approach_features
 
 CRASH = 1
 REGRESSED = (0, 2, 3)  # reward, energy, comfort: standardised + MSE
@@ -58,12 +64,20 @@ class GrounderConfig:
     ego_relative: bool = False  # also feed each vehicle's (x, y, vx, vy) minus the ego's (transformer only)
     mirror: bool = False  # average crash, energy and comfort over the state and its left-right mirror (highway)
     lanes: int = 0  # mirror: lanes of the straight road (the dataset's lanes_count; set from the data)
+    approach: bool = False  # also feed closest-approach features per action and vehicle (gapl.grounder.approach)
+    frame: tuple = ()  # approach: the observation's ObservationFrame as 7 numbers (set from the data)
 
     def __post_init__(self):
         check_choice("arch", self.arch, ("transformer", "mlp"))
         check_choice("ego_relative", self.ego_relative, (True, False))
         check_choice("mirror", self.mirror, (True, False))
         check_int("lanes", self.lanes, min_value=0, max_value=MAX_LANES)
+        check_choice("approach", self.approach, (True, False))
+        object.__setattr__(self, "frame", tuple(float(v) for v in self.frame))
+        if self.approach:
+            if self.arch != "transformer":
+                raise ValueError(f"approach=True needs arch='transformer' (its query and vehicle tokens), got arch={self.arch!r}")
+            ObservationFrame.from_tuple(self.frame)  # 7 numbers, valid ranges
         if self.mirror and self.lanes < 2:
             raise ValueError(f"mirror=True needs the road's lanes (2..{MAX_LANES}), got lanes={self.lanes}")
         check_int("n_vehicles", self.n_vehicles, min_value=1)
@@ -145,7 +159,11 @@ class GrounderTransformer(_Base):
     def __init__(self, cfg: GrounderConfig):
         super().__init__(cfg)
         d = cfg.d_model
-        self.vehicle_in = nn.Linear((cfg.n_features - 1) * (2 if cfg.ego_relative else 1), d)
+        n_in = (cfg.n_features - 1) * (2 if cfg.ego_relative else 1)
+        self.vehicle_in = nn.Linear(n_in + (N_VEHICLE_FEATURES if cfg.approach else 0), d)
+        if cfg.approach:
+            self.frame = ObservationFrame.from_tuple(cfg.frame)
+            self.action_in = nn.Linear(N_ACTION_FEATURES, d)
         self.vehicle_type = nn.Embedding(2, d)  # 0 = ego, 1 = other
         self.action_tokens = nn.Embedding(N_ACTIONS, d)
         layer = nn.TransformerEncoderLayer(d, cfg.n_heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
@@ -164,8 +182,12 @@ class GrounderTransformer(_Base):
         feats = obs[..., 1:]
         if self.cfg.ego_relative:  # highway-env observes the ego in the world frame; others per scenario
             feats = torch.cat([feats, feats - feats[:, :1]], -1)
-        tokens = self.vehicle_in(feats) + self.vehicle_type(self.types)
         actions = self.action_tokens.weight.expand(obs.shape[0], -1, -1)
+        if self.cfg.approach:  # closest-approach features (gapl.grounder.approach)
+            per_action, per_vehicle = approach_features(obs, self.frame)
+            feats = torch.cat([feats, per_vehicle], -1)
+            actions = actions + self.action_in(per_action)
+        tokens = self.vehicle_in(feats) + self.vehicle_type(self.types)
         x = torch.cat([actions, tokens], dim=1)
         pad = torch.cat([torch.zeros(obs.shape[0], N_ACTIONS, dtype=torch.bool, device=obs.device), ~present], 1)
         h = self.norm(self.encoder(x, src_key_padding_mask=pad)[:, :N_ACTIONS])

@@ -400,8 +400,12 @@ def load_grounder(
 
 
 # ------------------------------------------------------------------ the training run (recipes/train_grounder.py)
-DATA_SHAPE_FIELDS = ("n_vehicles", "n_features", "lanes")
+DATA_SHAPE_FIELDS = ("n_vehicles", "n_features", "lanes", "frame")
 """:class:`~gapl.grounder.model.GrounderConfig` fields taken from the dataset, not from the config."""
+
+PLACEHOLDER_FRAME = (0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0)
+"""A valid ``GrounderConfig.frame`` for checking a ``model:`` section before the dataset (which sets the real one)
+is read."""
 
 MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(GrounderConfig) if f.name not in DATA_SHAPE_FIELDS)
 """The keys of a ``model:`` section: the :class:`~gapl.grounder.model.GrounderConfig` fields a config sets."""
@@ -427,7 +431,8 @@ class GrounderRunConfig:
     model: dict = option(default_factory=model_defaults, doc="gapl.grounder.model.GrounderConfig without the data's "
                          f"shape: {', '.join(MODEL_FIELDS)} (arch: transformer | mlp, the baseline; ego_relative: also "
                          "feed each vehicle's features minus the ego's; mirror: average crash, energy and comfort over "
-                         "the state and its left-right mirror, highway only)")
+                         "the state and its left-right mirror, highway only; approach: closest-approach features per "
+                         "action and vehicle, gapl.grounder.approach)")
     train: TrainConfig = field(default_factory=TrainConfig)
     progress: bool = option(True, "progress bar")
     resume: bool = option(False, "continue from out/train_state.pt (written after every epoch)")
@@ -442,12 +447,15 @@ class GrounderRunConfig:
         return dataclasses.replace(self, data=interpolate(self, self.data), out=interpolate(self, self.out))
 
     def model_config(self, n_vehicles: int = GrounderConfig.n_vehicles,
-                     n_features: int = GrounderConfig.n_features, lanes: int = 3) -> GrounderConfig:
+                     n_features: int = GrounderConfig.n_features, lanes: int = 3,
+                     frame: tuple = PLACEHOLDER_FRAME) -> GrounderConfig:
         """The model's :class:`~gapl.grounder.model.GrounderConfig` for data of that shape (checks ``model:``;
-        ``lanes``: the dataset's lanes_count, used by ``model.mirror``)."""
+        ``lanes``: the dataset's lanes_count, used by ``model.mirror``; ``frame``: the dataset's
+        :class:`~gapl.grounder.approach.ObservationFrame` as a tuple, used by ``model.approach``)."""
         try:
             return GrounderConfig(n_vehicles=n_vehicles, n_features=n_features,
-                                  lanes=lanes if self.model.get("mirror") else 0, **self.model)
+                                  lanes=lanes if self.model.get("mirror") else 0,
+                                  frame=frame if self.model.get("approach") else (), **self.model)
         except (ConfigError, ValueError) as err:
             raise ConfigError(f"model.{err}") from None
 
@@ -480,6 +488,18 @@ def dataset_lanes(meta: Mapping[str, Any], field: str) -> int:
         raise ConfigError(f"{field}=true needs a dataset of one lanes_count; this one varies it over its env.grid "
                           f"{grid['lanes_count']}")
     return int(meta["env_config"]["lanes_count"])
+
+
+def dataset_frame(meta: Mapping[str, Any], field: str) -> tuple[float, ...]:
+    """The warm-up dataset's :class:`~gapl.grounder.approach.ObservationFrame` as a tuple (``ConfigError`` naming
+    ``field`` for a dataset over an env grid, whose observation ranges differ between its envs)."""
+    from gapl.grounder.approach import observation_frame
+
+    grid = (meta.get("config", {}).get("env") or {}).get("grid") or {}
+    if grid:
+        raise ConfigError(f"{field}=true needs a dataset of one env configuration; this one varies {sorted(grid)} "
+                          "over its env.grid")
+    return observation_frame(meta["env_id"], meta["env_config"]).as_tuple()
 
 
 def validate(cfg: GrounderRunConfig | Mapping[str, Any]) -> GrounderRunConfig:
@@ -536,7 +556,8 @@ def _train_and_save(cfg: GrounderRunConfig, data, meta) -> dict[str, Any]:
     if cfg.limit_samples is not None:
         tr = tr[: max(1, int(cfg.limit_samples) // 5)]
     mcfg = cfg.model_config(n_vehicles=obs.shape[1], n_features=obs.shape[2],
-                            lanes=dataset_lanes(meta, "model.mirror") if cfg.model.get("mirror") else 0)
+                            lanes=dataset_lanes(meta, "model.mirror") if cfg.model.get("mirror") else 0,
+                            frame=dataset_frame(meta, "model.approach") if cfg.model.get("approach") else ())
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     logger = RunLogger(cfg.logger, out)  # logs/ (CSV) + the chosen one (docs/logging.md)

@@ -209,3 +209,16 @@ def test_grounder_mirror_is_on_where_the_road_is_symmetric():
     stored = TrainRunConfig.from_dict({"scenario": "highway"}).to_dict()
     del stored["grounder"]["mirror"]
     assert TrainRunConfig.from_stored(stored).grounder.mirror == "off"
+
+
+def test_grounder_approach_needs_one_env_configuration():
+    from gapl.decision.config import TrainRunConfig
+
+    assert TrainRunConfig.from_dict({"scenario": "intersection", "grounder": {"approach": True}}).grounder.approach
+    with pytest.raises(ConfigError, match=r"grounder.approach=true needs one env configuration.*\['lanes_count'\]"):
+        TrainRunConfig.from_dict({"grounder": {"approach": True}, "env": {"grid": {"lanes_count": [2, 4]}}})
+    with pytest.raises(ConfigError, match="grounder.approach="):
+        TrainRunConfig.from_dict({"grounder": {"approach": "yes"}})
+    stored = TrainRunConfig.from_dict({"scenario": "intersection"}).to_dict()
+    del stored["grounder"]["approach"]  # a config stored before the option existed: its grounder had none
+    assert TrainRunConfig.from_stored(stored).grounder.approach is False
