@@ -141,19 +141,12 @@ def test_the_model_reads_the_features():
     assert model(torch.cat([near, far])).shape == (2, 5, 4)
 
 
-def test_train_grounder_with_approach_round_trips(tmp_path):
+def test_train_grounder_with_approach_round_trips(train_tiny_highway):
     """A tiny warm-up, then ``recipes/train_grounder.py model.approach=true``'s run: the checkpoint carries the
     dataset's observation frame and reloads to the same predictions; an env grid is refused."""
-    from gapl.effects.warmup import WarmupConfig, generate_warmup
-    from gapl.grounder.train import dataset_frame, load_grounder, predict, run
+    from gapl.grounder.train import dataset_frame, load_grounder, predict
 
-    data = tmp_path / "w"
-    generate_warmup(WarmupConfig(scenario="highway", samples=40, horizon=2, workers=1, out=str(data),
-                                 env={"lanes_count": 2}), progress=False)
-    out = tmp_path / "g"
-    run({"scenario": "highway", "data": str(data), "out": str(out), "model": {"approach": True, "d_model": 16},
-         "train": {"max_epochs": 2, "patience": 2, "batch_size": 4}, "progress": False})
-    model, _ = load_grounder(out / "grounder.pt", scenario="highway")
+    model, _, out = train_tiny_highway({"approach": True})
     assert model.cfg.approach and model.cfg.frame == (0.0, 200.0, 8.0, 80.0, 80.0, 20.0, 30.0)
     obs = torch.rand(3, 10, 5)
     obs[..., 0] = 1.0

@@ -87,19 +87,12 @@ def test_mirror_is_refused_where_the_road_is_not_symmetric(tmp_path):
     assert dataset_lanes({"config": {"env": {}}, "env_config": {"lanes_count": 4}}, "model.mirror") == 4
 
 
-def test_train_grounder_with_mirror_round_trips(tmp_path):
+def test_train_grounder_with_mirror_round_trips(train_tiny_highway):
     """A tiny warm-up, then ``recipes/train_grounder.py model.mirror=true``'s run: the checkpoint carries mirror
     and the dataset's lanes, and reloads to the same predictions."""
-    from gapl.effects.warmup import WarmupConfig, generate_warmup
-    from gapl.grounder.train import load_grounder, predict, run
+    from gapl.grounder.train import load_grounder, predict
 
-    data = tmp_path / "w"
-    generate_warmup(WarmupConfig(scenario="highway", samples=40, horizon=2, workers=1, out=str(data),
-                                 env={"lanes_count": 2}), progress=False)
-    out = tmp_path / "g"
-    run({"scenario": "highway", "data": str(data), "out": str(out), "model": {"mirror": True, "d_model": 16},
-         "train": {"max_epochs": 2, "patience": 2, "batch_size": 4}, "progress": False})
-    model, meta = load_grounder(out / "grounder.pt", scenario="highway")
+    model, meta, out = train_tiny_highway({"mirror": True})
     assert model.cfg.mirror and model.cfg.lanes == 2
     obs = torch.rand(3, 10, 5)
     obs[..., 0] = 1.0
