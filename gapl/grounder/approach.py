@@ -8,10 +8,11 @@ computed from the observation:
 
 * every observed vehicle moves on at its observed velocity;
 * the ego, under each of the 5 meta-actions held for the horizon (the paper's repeat reading), moves along its
-  current heading with a speed that goes to the highest (FASTER) or lowest (SLOWER) target speed of the scenario
+  current heading (the direction of its observed velocity; ``+x`` when it stands still) with a speed that goes to the highest (FASTER) or lowest (SLOWER) target speed of the scenario
   at :data:`ACCELERATION`, or stays (IDLE, lane changes), and the lane changes add a lateral shift of one lane
   width (:data:`LANE_WIDTH`) to the left or right over :data:`LANE_CHANGE_TIME`;
-* on a grid of times ``0, 0.5, ..., 10 s`` the distance between the ego and each vehicle is measured in the
+* on a grid of times ``0, 0.5, ..., 10 s`` (the paper's L = 10 decisions at one per second, whatever the dataset's
+  horizon) the distance between the ego and each vehicle is measured in the
   ego's current frame, in car lengths along its heading and car widths across (:data:`CAR_SIZE`), so a
   distance below 1 is about a collision.
 
