@@ -130,15 +130,20 @@ def test_bad_frames_and_configs_are_refused():
 
 
 def test_the_model_reads_the_features():
-    """Two scenes that differ only in whether a crossing vehicle keeps its speed get different outputs for IDLE
-    from an approach model, and the features change its inputs (they are not ignored)."""
+    """The features reach the output: with the per-action and per-vehicle feature weights zeroed, the same
+    observation gives other effects, and the output keeps its shape."""
     torch.manual_seed(0)
     model = build_grounder(GrounderConfig(n_vehicles=4, approach=True, frame=ABSOLUTE.as_tuple(), d_model=16)).eval()
-    near = _obs(ABSOLUTE, [(0.0, 0.0, 10.0, 0.0), (50.0, -50.0, 0.0, 10.0)])
-    far = _obs(ABSOLUTE, [(0.0, 0.0, 10.0, 0.0), (50.0, -50.0, 0.0, 10.0)])
-    far[0, 1, 0] = 0.0
-    assert not torch.allclose(model(near), model(far))
-    assert model(torch.cat([near, far])).shape == (2, 5, 4)
+    obs = _obs(ABSOLUTE, [(0.0, 0.0, 10.0, 0.0), (50.0, -50.0, 0.0, 10.0)])
+    with torch.no_grad():
+        before = model(obs)
+        model.action_in.weight.zero_()
+        without_action = model(obs)
+        model.vehicle_in.weight[:, -4:].zero_()  # the last 4 inputs of a vehicle token are its features
+        without_both = model(obs)
+    assert before.shape == (1, 5, 4)
+    assert not torch.allclose(before, without_action)
+    assert not torch.allclose(without_action, without_both)
 
 
 def test_train_grounder_with_approach_round_trips(train_tiny_highway):
