@@ -548,6 +548,7 @@ def _ranks(x: np.ndarray) -> np.ndarray:
 
 TIE_ATOL = 1e-6
 """psi units: truth actions this close to a state's best psi are tied for best (identical rollouts give equal psi)."""
+_SLOWER = ACTION_NAMES.index("SLOWER")
 
 
 def decision_metrics(pred_psi: np.ndarray, true_psi: np.ndarray) -> dict[str, Any]:
@@ -557,7 +558,14 @@ def decision_metrics(pred_psi: np.ndarray, true_psi: np.ndarray) -> dict[str, An
     the truth: within :data:`TIE_ATOL` of the row's maximum, so where the truth ties several actions (a lane change
     that cannot happen, e.g. LANE_LEFT on the leftmost lane, is the same rollouts as IDLE) each of them agrees.
     ``best_share`` counts the truth's ``argmax`` (ties: the lowest index). Spearman is the mean over states where
-    both rows vary (``spearman_states`` counts them)."""
+    both rows vary (``spearman_states`` counts them).
+
+    ``braking`` splits the disagreements by what went wrong, the question behind a policy that brakes everywhere:
+    ``missed_go``, the source chose SLOWER where SLOWER is not psi-best in the truth (it braked where another
+    action is better); ``missed_brake``, it chose another action where SLOWER is psi-best (it went where braking is
+    best); ``wrong_go``, it chose a non-best action other than SLOWER where SLOWER is not best either. Each is a
+    share of the states, with ``regret_<kind>`` its part of ``regret`` (the three parts sum to the mean regret up to
+    :data:`TIE_ATOL`); ``brake_best`` is the share of states where SLOWER is psi-best (ties included)."""
     pred_psi, true_psi = np.asarray(pred_psi, dtype=np.float64), np.asarray(true_psi, dtype=np.float64)
     s = true_psi.shape[0]
     chosen, best = pred_psi.argmax(1), true_psi.argmax(1)
@@ -571,6 +579,14 @@ def decision_metrics(pred_psi: np.ndarray, true_psi: np.ndarray) -> dict[str, An
     den = np.sqrt((rp**2).sum(1) * (rt**2).sum(1))
     ok = den > 0
     rho = (rp * rt).sum(1)[ok] / den[ok]
+    wrong = ~is_best[np.arange(s), chosen]
+    brake_best = is_best[:, _SLOWER]
+    kinds = {"missed_go": wrong & (chosen == _SLOWER), "missed_brake": wrong & (chosen != _SLOWER) & brake_best,
+             "wrong_go": wrong & (chosen != _SLOWER) & ~brake_best}
+    braking = {"brake_best": float(brake_best.mean())}
+    for kind, m in kinds.items():
+        braking[kind] = float(m.mean())
+        braking[f"regret_{kind}"] = float(np.where(m, regret, 0.0).sum() / s)
     return {
         "states": int(s),
         "agreement": float(is_best[np.arange(s), chosen].mean()),
@@ -586,6 +602,7 @@ def decision_metrics(pred_psi: np.ndarray, true_psi: np.ndarray) -> dict[str, An
         "best_share": {ACTION_NAMES[a]: float((best == a).mean()) for a in range(N_ACTIONS)},
         # what the shaped reward pays on average for each action (utility_baseline=actions) if the source were the truth
         "truth_advantage": {ACTION_NAMES[a]: float((true_psi[:, a] - true_psi.mean(1)).mean()) for a in range(N_ACTIONS)},
+        "braking": braking,
     }
 
 
@@ -791,6 +808,15 @@ def render_section(report: dict[str, Any]) -> str:
                   "(`decision.utility_baseline=actions`) pays on average for each action under perfect advice:", "",
                   "| | " + " | ".join(ACTION_NAMES) + " |", "|---|" + "---|" * N_ACTIONS,
                   "| truth | " + " | ".join(f"{base['truth_advantage'][a]:+.2f}" for a in ACTION_NAMES) + " |"]
+    if "braking" in base:
+        lines += ["", "Where the disagreements are (share of the states / their part of the mean regret): braked where "
+                  "another action is psi-best, went where SLOWER is psi-best, another wrong action (SLOWER psi-best in "
+                  f"{_pct(base['braking']['brake_best'])} of the states, ties included):", "",
+                  "| source | braked, the truth goes | went, the truth brakes | another wrong action |", "|---|---|---|---|"]
+        for label, res in sources.items():
+            b = res["overall"]["braking"]
+            lines.append(f"| {label} | " + " | ".join(f"{_pct(b[k])} / {_f(b['regret_' + k])}"
+                                                      for k in ("missed_go", "missed_brake", "wrong_go")) + " |")
     lines += ["", "Per-effect error over (state, action) pairs (MAE / R²):", "",
               "| source | " + " | ".join(EFFECT_NAMES) + " |", "|---|" + "---|" * N_EFFECTS]
     for label, res in sources.items():

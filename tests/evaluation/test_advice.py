@@ -80,6 +80,23 @@ def test_agreement_counts_every_action_tied_for_best_in_the_truth():
     assert advice.decision_metrics(pred, near)["agreement"] == pytest.approx(1 / 3)
 
 
+def test_braking_split_of_the_disagreements_known_answers():
+    # A: SLOWER best, FASTER chosen (went where braking is best); B: LANE_LEFT, IDLE and SLOWER tie, SLOWER chosen
+    # (agrees); C: IDLE best, SLOWER chosen (braked where the truth goes); D: IDLE best, LANE_RIGHT chosen
+    truth = np.array([[0, 0, 0, 0, 5], [3, 3, 1, 0, 3], [0, 4, 0, 0, 1], [0, 4, 2, 0, 1]], float)
+    pred = np.array([[0, 0, 0, 9, 0], [0, 0, 0, 0, 9], [0, 0, 0, 0, 9], [0, 0, 9, 0, 0]], float)
+    m = advice.decision_metrics(pred, truth)
+    b = m["braking"]
+    assert b["brake_best"] == 0.5  # A and B (a tie counts)
+    assert (b["missed_go"], b["missed_brake"], b["wrong_go"]) == (0.25, 0.25, 0.25)
+    assert (b["regret_missed_go"], b["regret_missed_brake"], b["regret_wrong_go"]) == pytest.approx((3 / 4, 5 / 4, 2 / 4))
+    assert m["regret"] == pytest.approx(b["regret_missed_go"] + b["regret_missed_brake"] + b["regret_wrong_go"])
+    # the shared tables: state 1 brakes where LANE_LEFT is best, states 2 and 3 choose a wrong "go" action
+    b = advice.decision_metrics(np.array(PRED_PSI, float), np.array(TRUTH_PSI, float))["braking"]
+    assert (b["brake_best"], b["missed_go"], b["missed_brake"], b["wrong_go"]) == (0.25, 0.25, 0.0, 0.5)
+    assert (b["regret_missed_go"], b["regret_wrong_go"]) == pytest.approx((4 / 4, 11 / 4))
+
+
 def test_psi_crash_term_changes_the_best_action():
     eff = table([[0, 2, 0, 5, 0]])
     eff[0, 3, 1] = 0.5  # FASTER: highest reward but crash probability 0.5 -> psi 5 - 20 * 0.5 = -5
@@ -284,6 +301,8 @@ def test_report_with_grounder_and_llm_through_an_openai_compatible_server(truth_
     assert "grounder" in report["psi_stats"]
     text = (tmp_path / "advice.md").read_text()
     assert text.count("<!-- section:highway -->") == 1 and "| LLM openai/fake-model |" in text
+    b = report["sources"]["grounder"]["overall"]["braking"]  # the disagreements' split, one row per source
+    assert f"| grounder | {advice._pct(b['missed_go'])} / {advice._f(b['regret_missed_go'])} | " in text
     assert (tmp_path / "fig" / "highway_reliability.png").stat().st_size > 1000
     assert json.loads((tmp_path / "rep" / "report-highway.json").read_text())["truth"]["states"] == 6
     advice.update_doc(tmp_path / "advice.md", "highway", "<!-- section:highway -->\nnew\n<!-- end:highway -->\n")
