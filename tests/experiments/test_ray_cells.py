@@ -235,7 +235,7 @@ def test_cells_on_a_two_node_cluster_survive_a_killed_worker_and_equal_the_embed
         first = json.loads((train_dir / "worker.json").read_text())
         os.kill(first["pid"], signal.SIGKILL)
         # generous bounds: both plans share the cores with the cluster's two raylets (and, in CI, the other test
-        # worker); on a loaded 2-core machine the embedded plan once needed more than 400 s after the cluster's
+        # worker), so on a loaded 2-core machine the embedded plan can need several minutes after the cluster's
         out, err = cluster.communicate(timeout=900)
         assert cluster.returncode == 0, out[-2000:] + err[-3000:]
         e_out, e_err = embedded.communicate(timeout=900)
