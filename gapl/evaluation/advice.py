@@ -589,7 +589,7 @@ def decision_metrics(pred_psi: np.ndarray, true_psi: np.ndarray) -> dict[str, An
         braking[f"regret_{kind}"] = float(np.where(m, regret, 0.0).sum() / s)
     return {
         "states": int(s),
-        "agreement": float(is_best[np.arange(s), chosen].mean()),
+        "agreement": float((~wrong).mean()),
         "regret": float(regret.mean()),
         "regret_random": float((top[:, None] - true_psi).mean()),
         "agreement_random": float(is_best.mean()),  # a uniformly random action is psi-best with this probability

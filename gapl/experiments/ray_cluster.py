@@ -134,15 +134,24 @@ def connect(cluster: ClusterConfig, workers: int, prefix: str = "cluster") -> It
     import ray
 
     if cluster.embedded:
-        # one node on 127.0.0.1, no interface IP: read by the processes ray.init starts, so it is set for the
-        # call only (left in os.environ, it would make a later `ray start` of a worker node refuse to join)
-        key = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+        # one node on 127.0.0.1, no interface IP. Ray reads this switch once, when ray_constants is imported:
+        # the processes ray.init starts read the environment variable, this process (which imported ray
+        # already) the module's constant, so both are set for the call only (left in os.environ, the variable
+        # would make a later `ray start` of a worker node refuse to join). `_node_ip_address="127.0.0.1"` is not
+        # enough: Ray replaces it with the interface address (measured, ray 2.60).
+        from ray._private import ray_constants
+
+        key = ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR
         ours = key not in os.environ  # a user's own setting is kept
-        os.environ.setdefault(key, "0")
+        saved = ray_constants.ENABLE_RAY_CLUSTER
+        if ours:
+            os.environ[key] = "0"
+            ray_constants.ENABLE_RAY_CLUSTER = False
         try:
             ctx = ray.init(address="local", num_cpus=workers, include_dashboard=cluster.dashboard,
                            log_to_driver=False, logging_level="ERROR")
         finally:
+            ray_constants.ENABLE_RAY_CLUSTER = saved
             if ours:
                 del os.environ[key]
     else:

@@ -97,6 +97,31 @@ def free_port(host: str) -> int:
         return s.getsockname()[1]
 
 
+EMBEDDED_ADDRESSES = """
+import json, ray  # imported before connect, as the runner does: Ray reads its loopback switch at import
+from gapl.experiments.ray_cluster import ClusterConfig, connect
+
+@ray.remote(num_cpus=1)
+def where():
+    return ray.util.get_node_ip_address()
+
+with connect(ClusterConfig(), workers=1) as info:
+    print(json.dumps({"gcs": info["address"], "nodes": [n["NodeManagerAddress"] for n in ray.nodes()],
+                      "task": ray.get(where.remote()), "cpus": info["cpus"]}))
+"""
+
+
+def test_the_embedded_ray_stays_on_loopback_even_when_ray_was_imported_first():
+    """The embedded Ray's GCS, raylet and workers are on 127.0.0.1, not the machine's interface address."""
+    res = subprocess.run([sys.executable, "-c", EMBEDDED_ADDRESSES], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["gcs"].startswith("127.0.0.1:") and out["nodes"] == ["127.0.0.1"], out
+    assert out["task"] == "127.0.0.1" and out["cpus"] == 1.0, out
+    assert "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER" not in os.environ
+
+
 def test_an_unreachable_address_fails_fast_naming_cluster_address(tmp_path):
     t0 = time.time()
     res = subprocess.run(cli(tmp_path, f"cluster.address=127.0.0.2:{free_port('127.0.0.2')}"), cwd=ROOT,
