@@ -695,11 +695,9 @@ def _shares_text(values: dict[str, Any], top: int = 3) -> str:
 def plot(scenario: str, rows: Sequence[dict[str, Any]], path: Path) -> None:
     """``curves-<scenario>.png``: the four metrics against frames, one line and 95 % band per variant,
     the baselines as horizontal dashed lines."""
-    import matplotlib
+    from gapl.experiments.plots import _pyplot, _savefig
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), constrained_layout=True)
     names = list(dict.fromkeys(r["name"] for r in rows if r["kind"] == "curve"))
     for ax, (m, label) in zip(axes.flat, PLOT_METRICS):
@@ -724,8 +722,7 @@ def plot(scenario: str, rows: Sequence[dict[str, Any]], path: Path) -> None:
     axes.flat[0].legend(fontsize=8)
     fig.suptitle(f"{scenario}: deterministic policy on the fixed evaluation episodes (mean, 95 % band over seeds)")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _savefig(fig, path)  # atomically: a kill leaves the previous PNG, not half of one
 
 
 def write_outputs(cfg: CurvesConfig) -> dict[str, Any]:
