@@ -457,9 +457,9 @@ class EstimateConfig:
     cell_start_s: float = option(1.0, "seconds per cell for its config, env construction and result (a Ray worker "
                                       "runs up to 16 cells, so imports are paid once per worker)", min=0.0)
     grounder_s: float = option(15.0, "seconds of grounder training per artifact cell", min=0.0)
-    parallel_speedup: float = option(1.7, "the cells' summed wall time over the plan's wall time with workers=2 "
-                                          "(measured 1.69 on the small budget, docs/paper_tables.md)", min=0.0,
-                                     min_inclusive=False)
+    parallel_speedup: float = option(1.56, "the estimated single-cell time (these speeds) over the plan's wall "
+                                           "time with workers=2 (measured 158 / 101 min = 1.56 on the small budget, "
+                                           "docs/paper_tables.md)", min=0.0, min_inclusive=False)
 
     def check(self) -> None:
         from gapl.envs import SCENARIOS
