@@ -98,7 +98,8 @@ def free_port(host: str) -> int:
 
 
 EMBEDDED_ADDRESSES = """
-import json, ray  # imported before connect, as the runner does: Ray reads its loopback switch at import
+import json, os, ray  # imported before connect, as the runner does: Ray reads its loopback switch at import
+from ray._private import ray_constants
 from gapl.experiments.ray_cluster import ClusterConfig, connect
 
 @ray.remote(num_cpus=1)
@@ -107,7 +108,9 @@ def where():
 
 with connect(ClusterConfig(), workers=1) as info:
     print(json.dumps({"gcs": info["address"], "nodes": [n["NodeManagerAddress"] for n in ray.nodes()],
-                      "task": ray.get(where.remote()), "cpus": info["cpus"]}))
+                      "task": ray.get(where.remote()), "cpus": info["cpus"],
+                      "left_set": ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR in os.environ,
+                      "constant": ray_constants.ENABLE_RAY_CLUSTER}))
 """
 
 
@@ -119,7 +122,8 @@ def test_the_embedded_ray_stays_on_loopback_even_when_ray_was_imported_first():
     out = json.loads(res.stdout.strip().splitlines()[-1])
     assert out["gcs"].startswith("127.0.0.1:") and out["nodes"] == ["127.0.0.1"], out
     assert out["task"] == "127.0.0.1" and out["cpus"] == 1.0, out
-    assert "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER" not in os.environ
+    # the switch is set for ray.init only: a later `ray start` of a worker node from this process could still join
+    assert out["left_set"] is False and out["constant"] is True, out
 
 
 def test_an_unreachable_address_fails_fast_naming_cluster_address(tmp_path):
