@@ -9,7 +9,8 @@ Three parts (``docs/learning_curves.md``):
   :func:`make_plan` (one main-job run per scenario, variant and seed, and the baselines on the same
   evaluation episodes), :func:`run_plan` (subprocesses, ``workers`` at a time, resumable).
 * **Aggregation**: :func:`aggregate` (mean and 95 % t interval over seeds per variant and frame),
-  :func:`auc` (area under the success curve), :func:`frames_to_reach`, :func:`write_outputs`
+  :func:`auc` (area under the success curve), :func:`frames_to_reach`, :func:`half_frames_verdict`,
+  :func:`write_outputs`
   (``curves-<scenario>.csv``, ``.png`` and ``curves.md``).
 
 Example:
@@ -559,6 +560,18 @@ def frames_to_reach(mean_rows: Sequence[dict[str, Any]], target: float | None, m
     return None
 
 
+def half_frames_verdict(frames: int | None, ppo_frames: int | None) -> str:
+    """Issue 17's "reaches plain PPO's final success in at most half its frames", from the first frames at
+    which a variant's mean success curve (``frames``) and plain PPO's own (``ppo_frames``) reach plain PPO's
+    final mean success: ``yes`` (``frames <= ppo_frames / 2``), ``no``, ``trivial`` (plain PPO's curve is there
+    at frame 0, so any variant that is there at frame 0 "meets" it) or ``n/a`` (no plain PPO runs)."""
+    if ppo_frames is None:
+        return "n/a"
+    if ppo_frames == 0:
+        return "trivial" if frames == 0 else "no"
+    return "yes" if frames is not None and 2 * frames <= ppo_frames else "no"
+
+
 def load_curves(cfg: CurvesConfig, scenario: str) -> dict[str, dict[int, list[dict[str, Any]]]]:
     """``{variant: {seed: curve rows}}`` of the runs of ``scenario`` that have a ``curve.csv``."""
     out: dict[str, dict[int, list[dict[str, Any]]]] = {}
@@ -593,7 +606,8 @@ def scenario_table(curves: dict[str, dict[int, list[dict[str, Any]]]], baselines
                    ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """The aggregated CSV rows of one scenario (curves, then baselines) and its markdown summary numbers:
     per variant the final success (mean and CI over seeds), the AUC of success (mean and CI over the
-    seeds' AUCs) and the frames at which its mean success curve first reaches plain PPO's final mean success."""
+    seeds' AUCs), the frames at which its mean success curve first reaches plain PPO's final mean success and
+    whether that is in at most half plain PPO's own frames (:func:`half_frames_verdict`)."""
     rows: list[dict[str, Any]] = []
     means: dict[str, list[dict[str, Any]]] = {}
     for variant, per_seed in curves.items():
@@ -603,7 +617,8 @@ def scenario_table(curves: dict[str, dict[int, list[dict[str, Any]]]], baselines
         rows.append({"kind": "baseline", "name": b, "frames": None, "seeds": None,
                      **{f"{m}_mean": vals.get(m) for m in SUMMARY_METRICS}})
     ppo_final = means["ppo"][-1]["success_rate_mean"] if "ppo" in means else None
-    summary: dict[str, Any] = {"ppo_final_success": ppo_final, "variants": {}}
+    ppo_frames = frames_to_reach(means["ppo"], ppo_final) if "ppo" in means else None
+    summary: dict[str, Any] = {"ppo_final_success": ppo_final, "ppo_frames_to_final": ppo_frames, "variants": {}}
     for variant, per_seed in curves.items():
         finals = [rows_[-1].get("success_rate") for rows_ in per_seed.values()]
         last = means[variant][-1]
@@ -614,6 +629,9 @@ def scenario_table(curves: dict[str, dict[int, list[dict[str, Any]]]], baselines
             "auc_success": mean_ci([auc(r) for r in per_seed.values()]),
             "auc_minus_ppo": paired_auc_difference(per_seed, curves.get("ppo", {})) if variant != "ppo" else None,
             "frames_to_ppo_final": frames_to_reach(means[variant], ppo_final)}
+        summary["variants"][variant]["in_half_ppo_frames"] = (
+            None if variant == "ppo" else half_frames_verdict(summary["variants"][variant]["frames_to_ppo_final"],
+                                                              ppo_frames))
     return rows, summary
 
 
@@ -654,17 +672,19 @@ def markdown(scenario: str, summary: dict[str, Any], baselines: dict[str, dict[s
              f"mean and 95 % t interval over seeds), its difference to plain PPO's paired by seed (every variant "
              f"of a seed starts from the same policy weights; mean and 95 % t interval of the differences), and "
              f"the frames at which a variant's mean success curve first reaches plain PPO's final mean success "
-             f"({_fmt(ppo)}).", ""]
+             f"({_fmt(ppo)}), and whether that is in at most half the frames plain PPO's own mean curve needs "
+             f"(yes / no; trivial where plain PPO's is there at frame 0).", ""]
     body = []
     for variant, v in summary["variants"].items():
         reach = v["frames_to_ppo_final"]
         d = v.get("auc_minus_ppo")
         paired = "" if d is None else f"{_fmt_ci(d['diff'])}; {d['above']} / {d['equal']} / {d['below']}"
         body.append([VARIANT_LABELS.get(variant, variant), v["seeds"], v["last_frames"], _fmt_ci(v["final_success"]),
-                     _fmt_ci(v["auc_success"]), paired, "not reached" if reach is None else str(reach)])
+                     _fmt_ci(v["auc_success"]), paired, "not reached" if reach is None else str(reach),
+                     v.get("in_half_ppo_frames") or ""])
     lines.append(markdown_table(["variant", "seeds", "frames", "final success", "AUC success",
                                  "AUC minus PPO's, paired by seed; seeds above / equal / below",
-                                 "frames to PPO's final success"], body))
+                                 "frames to PPO's final success", "in half PPO's frames"], body))
     head = ["success", "CR", "progress [m]", "speed [m/s]", "env return", "actions"]
 
     def driving(v: dict[str, Any]) -> list[str]:

@@ -247,16 +247,28 @@ def test_aggregation_of_hand_made_curves_gives_known_means_cis_and_auc(tmp_path)
     assert v["ppo"]["auc_minus_ppo"] is None
     assert summary["ppo_final_success"] == pytest.approx(0.5)
     assert v["gapl"]["frames_to_ppo_final"] == 8 and v["ppo"]["frames_to_ppo_final"] == 8
+    assert summary["ppo_frames_to_final"] == 8 and v["gapl"]["in_half_ppo_frames"] == "no"  # 8 > 8 / 2
+    assert v["ppo"]["in_half_ppo_frames"] is None
     assert float(out[("gapl", "16")]["share_FASTER_mean"]) == pytest.approx(0.75)
     assert float(out[("idm_mobil", "")]["progress_mean"]) == 55.0
     assert v["gapl"]["final"]["share_SLOWER"] == pytest.approx(0.25) and v["ppo"]["final"]["progress"] == 1.0
     md = (tmp_path / "out" / "curves.md").read_text()
     assert "## merge" in md and "GAPL" in md and "IDM/MOBIL" in md
-    assert f"| {_fmt_ci(d['diff'])}; 1 / 1 / 1 |" in md  # the paired column, GAPL's row
+    assert f"| {_fmt_ci(d['diff'])}; 1 / 1 / 1 | 8 | no |" in md  # the paired column, GAPL's row
     # the last point's driving table and the baselines': success, CR, progress, speed, return, actions
     assert "| GAPL | 0.750 | 0.250 | 1.0 | 20.75 | 7.50 | FASTER 75 %, SLOWER 25 % |" in md
     assert "| IDM/MOBIL | 2 | 0.500 | 0.250 | 55.0 | 21.00 | 7.00 | IDLE 75 %, FASTER 25 % |" in md
     assert (tmp_path / "out" / "curves-merge.png").stat().st_size > 10_000
+
+
+def test_half_the_frames_verdict_known_answers():
+    from gapl.experiments.curves import half_frames_verdict
+
+    assert half_frames_verdict(4, 8) == "yes" and half_frames_verdict(2, 8) == "yes"  # at most half: 4 <= 8 / 2
+    assert half_frames_verdict(5, 8) == "no" and half_frames_verdict(8, 8) == "no"
+    assert half_frames_verdict(None, 8) == "no"  # never reached
+    assert half_frames_verdict(0, 0) == "trivial" and half_frames_verdict(4, 0) == "no"
+    assert half_frames_verdict(0, None) == "n/a" and half_frames_verdict(None, None) == "n/a"
 
 
 def test_bad_plan_input_names_the_field_before_any_work(tmp_path):
