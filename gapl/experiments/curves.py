@@ -622,16 +622,15 @@ def scenario_table(curves: dict[str, dict[int, list[dict[str, Any]]]], baselines
     for variant, per_seed in curves.items():
         finals = [rows_[-1].get("success_rate") for rows_ in per_seed.values()]
         last = means[variant][-1]
+        reach = frames_to_reach(means[variant], ppo_final)
         summary["variants"][variant] = {
             "seeds": len(per_seed), "last_frames": last["frames"],
             "final_success": mean_ci(finals),
             "final": {m: last[f"{m}_mean"] for m in SUMMARY_METRICS},
             "auc_success": mean_ci([auc(r) for r in per_seed.values()]),
             "auc_minus_ppo": paired_auc_difference(per_seed, curves.get("ppo", {})) if variant != "ppo" else None,
-            "frames_to_ppo_final": frames_to_reach(means[variant], ppo_final)}
-        summary["variants"][variant]["in_half_ppo_frames"] = (
-            None if variant == "ppo" else half_frames_verdict(summary["variants"][variant]["frames_to_ppo_final"],
-                                                              ppo_frames))
+            "frames_to_ppo_final": reach,
+            "in_half_ppo_frames": None if variant == "ppo" else half_frames_verdict(reach, ppo_frames)}
     return rows, summary
 
 
